@@ -1,0 +1,89 @@
+"""reloc-frames: look at and convert RGB-D frame directories.
+
+  reloc-frames info DIR              frames, resolution, intrinsics, valid depth, pose coverage
+  reloc-frames convert SRC DST       any readable layout (native, TUM RGB-D, 7-Scenes) to native
+  reloc-frames illuminate SRC DST    illumination-modified copy (seed recipe, or --preset dark)
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from ..frames import FrameFormatError, convert, open_frames
+from .common import progress
+
+
+def cmd_info(a) -> int:
+    src = open_frames(a.dir, tum_camera=a.tum_camera)
+    intr = src.intrinsics
+    n = len(src)
+    step = max(1, n // a.sample) if n else 1
+    sample = list(range(0, n, step))
+    valid = [float((src[i].depth() > 0).mean()) for i in sample]
+    posed = sum(f.pose is not None for f in src)
+    span = (src[n - 1].timestamp - src[0].timestamp) if n else 0.0
+    print(f"{src.root}")
+    print(f"  layout        {src.layout}")
+    print(f"  frames        {n}")
+    print(f"  time span     {span:.3f} s")
+    print(f"  resolution    {intr.width}x{intr.height}")
+    print(f"  intrinsics    fx={intr.fx:g} fy={intr.fy:g} cx={intr.cx:g} cy={intr.cy:g}")
+    print(f"  depth scale   {src.depth_scale:g} units per metre")
+    if valid:
+        print(f"  valid depth   {100 * np.mean(valid):.1f} % of pixels (mean over {len(sample)} frames)")
+    print(f"  poses         {posed} of {n} frames ({100 * posed / max(n, 1):.1f} %)")
+    return 0
+
+
+def cmd_convert(a) -> int:
+    out = convert(a.src, a.dst, tum_camera=a.tum_camera, progress=lambda it: progress(it, desc="convert"))
+    print(f"wrote {len(out)} frames to {out.root} (native, depth scale {out.depth_scale:g})")
+    return 0
+
+
+def cmd_illuminate(a) -> int:
+    from ..illumination import illuminate_dir
+    out = illuminate_dir(a.src, a.dst, seed=a.seed, preset=a.preset)
+    print(f"wrote {len(out)} frames to {out.root} (preset {a.preset}, seed {a.seed})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="reloc-frames", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    tum = dict(default=None, choices=["fr1", "fr2", "fr3"],
+               help="TUM layout without intrinsics.json: the published freiburg camera (default: from the folder name)")
+    p = sub.add_parser("info", help="describe a frame directory")
+    p.add_argument("dir")
+    p.add_argument("--tum-camera", **tum)
+    p.add_argument("--sample", type=int, default=50, help="frames sampled for the valid-depth share (default 50)")
+    p.set_defaults(fn=cmd_info)
+    p = sub.add_parser("convert", help="write any readable frame directory as a native one")
+    p.add_argument("src")
+    p.add_argument("dst")
+    p.add_argument("--tum-camera", **tum)
+    p.set_defaults(fn=cmd_convert)
+    p = sub.add_parser("illuminate", help="illumination-modified copy: colour changed, depth and poses untouched")
+    p.add_argument("src")
+    p.add_argument("dst")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default="seed", choices=["seed", "dark"],
+                   help="seed: the seed report's recipe (40 %% unmodified); dark: brightness 0.1-0.3 with sensor noise")
+    p.set_defaults(fn=cmd_illuminate)
+    return ap
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        return a.fn(a)
+    except (FrameFormatError, FileExistsError, FileNotFoundError) as e:
+        print(f"reloc-frames: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
