@@ -1,0 +1,1 @@
+"""Synthetic RGB-D scenes: textured rooms rendered with exact depth and poses."""
