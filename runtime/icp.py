@@ -1,0 +1,348 @@
+"""Depth-only pose: point-to-plane ICP of the query's depth against the retrieved keyframes' depth.
+
+For when the colour image carries nothing (a blind or dark camera): the query depth is lifted to 3D
+points, and each hypothesis (every candidate keyframe's pose, plus any pose the caller adds) is
+aligned coarse-to-fine against all candidates' small depth images at once. Data association is
+projective (a query point is looked up at the pixel it projects to in a keyframe), the update is a
+damped Gauss-Newton step of the point-to-plane error with Huber weights, in the world frame. The
+winner must pass a fitness gate: the share of query points lying on a keyframe surface, their RMS
+distance to it, the share of query points that a keyframe saw as free space (a wrong pose puts
+points where a keyframe looked through), how well the geometry constrains all six degrees of
+freedom, and agreement between hypotheses.
+
+Pure NumPy; a keyframe's target (points and normals in the world frame) is computed once and kept
+in ``KeyframeView.cache``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import Intrinsics
+from .geometry import inv_se3, rotation_error_deg, rotvec_to_R, se3, transform
+
+
+@dataclass(frozen=True)
+class IcpConfig:
+    strides: tuple = (16, 8, 8)          # query depth subsampling per level (full-resolution pixels)
+    thresholds: tuple = (0.25, 0.10, 0.04)   # association distance per level (metres)
+    iterations: tuple = (10, 10, 8)
+    max_points: int = 2500               # source points per level (seeded subsample beyond this)
+    keep_after_coarse: int = 3           # hypotheses kept after the coarse level
+    max_range: float = 6.0               # query depth beyond this is ignored (metres)
+    huber: float = 0.02                  # metres
+    inlier_distance: float = 0.03        # fitness: a point within this of a keyframe surface
+    seed: int = 0
+    # gate (calibrated on the map frames, docs/pose.md)
+    min_fitness: float = 0.55            # share of query points on a keyframe surface
+    max_rmse: float = 0.015              # metres, of those points (point-to-plane)
+    max_violation: float = 0.06          # share of visible query points in a keyframe's free space
+    min_constraint: float = 0.02         # smallest eigenvalue of the normalised translation Hessian
+    min_feature_inliers_as_seed: int = 6 # a rejected feature pose with this many inliers is also tried
+
+
+@dataclass
+class IcpResult:
+    ok: bool
+    T_wc: np.ndarray | None
+    reason: str = ""
+    confidence: float = 0.0
+    fitness: float = 0.0
+    rmse: float = float("nan")
+    violation: float = 1.0
+    constraint: float = 0.0
+    inliers: int = 0
+    num_points: int = 0
+    agreeing: int = 0                    # hypotheses that converged to the winner
+    details: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- depth images
+
+
+def downsample_depth(depth: np.ndarray, intr: Intrinsics, factor: int = 4,
+                     max_jump_rel: float = 0.03) -> tuple[np.ndarray, Intrinsics]:
+    """A small depth image for ICP targets: each output pixel is the mean of the 2x2 pixels at the
+    centre of its ``factor`` x ``factor`` block (exactly the block's centre), invalid when any of
+    them is invalid or they disagree by more than ``max_jump_rel`` of the depth (a depth edge).
+    Returns the float32 image and its intrinsics (``Intrinsics.scaled``)."""
+    d = np.asarray(depth, np.float32)
+    f = int(factor)
+    if f < 2 or f % 2:
+        raise ValueError(f"downsample factor must be an even integer >= 2, got {factor}")
+    h, w = d.shape
+    hs, ws = h // f, w // f
+    if hs == 0 or ws == 0:
+        raise ValueError(f"depth image {w}x{h} too small for factor {f}")
+    c = f // 2 - 1
+    blk = d[: hs * f, : ws * f].reshape(hs, f, ws, f)[:, c:c + 2, :, c:c + 2].reshape(hs, 2, ws, 2)
+    blk = blk.transpose(0, 2, 1, 3).reshape(hs, ws, 4)
+    lo, hi = blk.min(-1), blk.max(-1)
+    ok = (lo > 0) & (hi - lo <= max_jump_rel * lo)
+    small = np.where(ok, blk.mean(-1), 0.0).astype(np.float32)
+    return small, intr.scaled(ws, hs) if (ws * f, hs * f) == (w, h) else \
+        Intrinsics(ws, hs, intr.fx / f, intr.fy / f, (intr.cx + 0.5) / f - 0.5, (intr.cy + 0.5) / f - 0.5)
+
+
+def points_and_normals(depth: np.ndarray, intr: Intrinsics, max_jump_rel: float = 0.05):
+    """Camera-frame points (h,w,3), unit normals facing the camera (h,w,3), validity (h,w).
+
+    Normals from central differences; a pixel is valid when it and its four neighbours have depth
+    that agrees within ``max_jump_rel``."""
+    d = np.asarray(depth, np.float64)
+    h, w = d.shape
+    u = np.arange(w)[None, :]
+    v = np.arange(h)[:, None]
+    P = np.stack([(u - intr.cx) * d / intr.fx, (v - intr.cy) * d / intr.fy, d], axis=-1)
+    valid = np.zeros((h, w), bool)
+    N = np.zeros((h, w, 3))
+    if h < 3 or w < 3:
+        return P, N, valid
+    c = d[1:-1, 1:-1]
+    nb = [d[1:-1, 2:], d[1:-1, :-2], d[2:, 1:-1], d[:-2, 1:-1]]
+    ok = c > 0
+    for x in nb:
+        ok &= (x > 0) & (np.abs(x - c) <= max_jump_rel * c)
+    dx = P[1:-1, 2:] - P[1:-1, :-2]
+    dy = P[2:, 1:-1] - P[:-2, 1:-1]
+    n = np.cross(dx, dy)
+    nn = np.linalg.norm(n, axis=-1)
+    ok &= nn > 1e-12
+    n = n / np.maximum(nn, 1e-12)[..., None]
+    flip = (n * P[1:-1, 1:-1]).sum(-1) > 0          # make normals face the camera
+    n[flip] *= -1
+    N[1:-1, 1:-1] = n
+    valid[1:-1, 1:-1] = ok
+    return P, N, valid
+
+
+@dataclass
+class _Target:
+    T_cw: np.ndarray
+    intr: Intrinsics
+    depth: np.ndarray        # (h, w) metres
+    Pw: np.ndarray           # (h*w, 3) world points
+    Nw: np.ndarray           # (h*w, 3) world normals
+    valid: np.ndarray        # (h*w,) normal valid
+    T_wc: np.ndarray
+
+
+def _target(kf) -> _Target:
+    t = kf.cache.get("icp_target") if hasattr(kf, "cache") else None
+    if t is not None:
+        return t
+    P, N, valid = points_and_normals(kf.depth, kf.depth_intrinsics)
+    T = np.asarray(kf.T_wc, np.float64)
+    h, w = valid.shape
+    t = _Target(inv_se3(T), kf.depth_intrinsics, np.asarray(kf.depth, np.float64),
+                transform(T, P.reshape(-1, 3)), N.reshape(-1, 3) @ T[:3, :3].T, valid.reshape(-1), T)
+    if hasattr(kf, "cache"):
+        kf.cache["icp_target"] = t
+    return t
+
+
+def query_points(depth: np.ndarray, intr: Intrinsics, stride: int, max_range: float = 6.0,
+                 max_jump_rel: float = 0.05) -> np.ndarray:
+    """Camera-frame points of the query depth on a regular grid of ``stride`` pixels, off depth edges."""
+    d = np.asarray(depth, np.float32)
+    s = max(int(stride), 1)
+    off = s // 2
+    z = d[off::s, off::s]
+    vv, uu = np.mgrid[off:d.shape[0]:s, off:d.shape[1]:s]
+    ok = (z > 0) & (z < max_range)
+    # reject pixels on depth edges: compare with the neighbours one pixel away at full resolution
+    h, w = d.shape
+    for dv, du in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+        nv = np.clip(vv + dv, 0, h - 1)
+        nu = np.clip(uu + du, 0, w - 1)
+        zn = d[nv, nu]
+        ok &= (zn > 0) & (np.abs(zn - z) <= max_jump_rel * z)
+    z, uu, vv = z[ok].astype(np.float64), uu[ok], vv[ok]
+    return np.stack([(uu - intr.cx) * z / intr.fx, (vv - intr.cy) * z / intr.fy, z], axis=1)
+
+
+# --------------------------------------------------------------------------- association and ICP
+
+
+def _associate(Pw: np.ndarray, targets, thr: float):
+    """For each target: the indices of source points associated, their target points and normals."""
+    out = []
+    for tg in targets:
+        pc = transform(tg.T_cw, Pw)
+        z = pc[:, 2]
+        front = z > 1e-3
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.rint(tg.intr.fx * pc[:, 0] / z + tg.intr.cx)
+            v = np.rint(tg.intr.fy * pc[:, 1] / z + tg.intr.cy)
+        inside = front & (u >= 0) & (v >= 0) & (u < tg.intr.width) & (v < tg.intr.height)
+        idx = np.flatnonzero(inside)
+        pix = v[idx].astype(np.int64) * tg.intr.width + u[idx].astype(np.int64)
+        good = tg.valid[pix]
+        idx, pix = idx[good], pix[good]
+        q = tg.Pw[pix]
+        n = tg.Nw[pix]
+        dist = np.linalg.norm(Pw[idx] - q, axis=1)
+        close = dist < thr
+        out.append((idx[close], q[close], n[close], pc, inside))
+    return out
+
+
+def _gn_step(Pw: np.ndarray, assoc, huber: float, center: np.ndarray):
+    """One Gauss-Newton step of the point-to-plane error; returns (delta 6-vector, H, residuals)."""
+    rows_J, rows_r = [], []
+    for idx, q, n, _, _ in assoc:
+        if len(idx) == 0:
+            continue
+        p = Pw[idx] - center
+        r = ((Pw[idx] - q) * n).sum(1)
+        rows_J.append(np.concatenate([np.cross(p, n), n], axis=1))
+        rows_r.append(r)
+    if not rows_r:
+        return None, None, np.zeros(0)
+    J = np.concatenate(rows_J)
+    r = np.concatenate(rows_r)
+    a = np.abs(r)
+    w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12))
+    H = (J * w[:, None]).T @ J
+    g = (J * w[:, None]).T @ r
+    H_d = H + 1e-6 * np.trace(H) / 6 * np.eye(6)
+    try:
+        delta = -np.linalg.solve(H_d, g)
+    except np.linalg.LinAlgError:
+        return None, H, r
+    return delta, H, r
+
+
+def _apply(T: np.ndarray, delta: np.ndarray, center: np.ndarray) -> np.ndarray:
+    R = rotvec_to_R(delta[:3])
+    D = se3(R, center + delta[3:] - R @ center)
+    return D @ T
+
+
+def align(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, iterations: int,
+          huber: float = 0.02) -> np.ndarray:
+    """Point-to-plane ICP of camera-frame points against the targets from T_init; returns T_wc."""
+    T = np.asarray(T_init, np.float64).copy()
+    for _ in range(int(iterations)):
+        Pw = transform(T, src_cam)
+        assoc = _associate(Pw, targets, threshold)
+        center = Pw.mean(0)
+        delta, _, r = _gn_step(Pw, assoc, huber, center)
+        if delta is None or len(r) < 6:
+            break
+        T = _apply(T, delta, center)
+        if np.linalg.norm(delta[:3]) < 1e-4 and np.linalg.norm(delta[3:]) < 1e-4:
+            break
+    return T
+
+
+def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float) -> dict:
+    """Fitness evidence of a pose: fitness, rmse, free-space violation, constraint, inlier count."""
+    Pw = transform(T, src_cam)
+    n = len(Pw)
+    assoc = _associate(Pw, targets, inlier_distance)
+    on_surface = np.zeros(n, bool)
+    visible = np.zeros(n, bool)
+    violating = np.zeros(n, bool)
+    res_all = []
+    for (idx, q, nrm, pc, inside), tg in zip(assoc, targets):
+        on_surface[idx] = True
+        res_all.append(((Pw[idx] - q) * nrm).sum(1))
+        ii = np.flatnonzero(inside)
+        z = pc[ii, 2]
+        u = np.rint(tg.intr.fx * pc[ii, 0] / z + tg.intr.cx).astype(np.int64)
+        v = np.rint(tg.intr.fy * pc[ii, 1] / z + tg.intr.cy).astype(np.int64)
+        zt = tg.depth[v, u]
+        seen = zt > 0
+        visible[ii[seen]] = True
+        violating[ii[seen & (z < zt - (0.05 + 0.03 * zt))]] = True
+    r = np.concatenate(res_all) if res_all else np.zeros(0)
+    center = Pw.mean(0) if n else np.zeros(3)
+    _, H, _ = _gn_step(Pw, assoc, 1e9, center)
+    constraint = 0.0
+    if H is not None and len(r) > 0:
+        constraint = float(np.linalg.eigvalsh(H[3:, 3:] / len(r))[0])
+    n_vis = int(visible.sum())
+    return {
+        "fitness": float(on_surface.mean()) if n else 0.0,
+        "rmse": float(np.sqrt(np.mean(r * r))) if len(r) else float("nan"),
+        "violation": float((violating & ~on_surface).sum() / n_vis) if n_vis else 1.0,
+        "constraint": constraint,
+        "inliers": int(on_surface.sum()),
+        "points": n,
+    }
+
+
+def _subsample(P: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    if len(P) <= k:
+        return P
+    return P[np.sort(rng.choice(len(P), k, replace=False))]
+
+
+def _same_pose(A: np.ndarray, B: np.ndarray, t: float = 0.03, deg: float = 2.0) -> bool:
+    return float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < t and rotation_error_deg(A, B) < deg
+
+
+def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, conf: IcpConfig | None = None,
+                   extra_hypotheses=None) -> IcpResult:
+    """Depth-only pose of the query against the candidates' depth (module doc); gated."""
+    conf = conf or IcpConfig()
+    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
+    if not targets:
+        return IcpResult(False, None, reason="no keyframe depth for ICP")
+    if query_depth is None or not (np.asarray(query_depth) > 0).any():
+        return IcpResult(False, None, reason="no valid query depth")
+    rng = np.random.default_rng(conf.seed)
+    levels = [_subsample(query_points(query_depth, intrinsics, s, conf.max_range), conf.max_points, rng)
+              for s in conf.strides]
+    if len(levels[-1]) < 50:
+        return IcpResult(False, None, reason=f"too little valid query depth ({len(levels[-1])} points)")
+    hyps = [t.T_wc.copy() for t in targets] + [np.asarray(h, np.float64) for h in (extra_hypotheses or [])]
+    # coarse level for every hypothesis, keep the best few
+    scored = []
+    for h in hyps:
+        T = align(levels[0], targets, h, conf.thresholds[0], conf.iterations[0], conf.huber)
+        ev = evaluate(levels[0], targets, T, conf.thresholds[-1] * 2)
+        scored.append((ev["fitness"] - ev["violation"], T))
+    scored.sort(key=lambda x: -x[0])
+    finals = []
+    for _, T in scored[: max(conf.keep_after_coarse, 1)]:
+        for lvl in range(1, len(levels)):
+            T = align(levels[lvl], targets, T, conf.thresholds[lvl], conf.iterations[lvl], conf.huber)
+        ev = evaluate(levels[-1], targets, T, conf.inlier_distance)
+        finals.append((ev["fitness"] - ev["violation"], T, ev))
+    finals.sort(key=lambda x: -x[0])
+    _, T, ev = finals[0]
+    agreeing = sum(1 for _, T2, _ in finals if _same_pose(T, T2))
+    res = IcpResult(False, T, fitness=ev["fitness"], rmse=ev["rmse"], violation=ev["violation"],
+                    constraint=ev["constraint"], inliers=ev["inliers"], num_points=ev["points"],
+                    agreeing=agreeing, details={**ev, "agreeing": agreeing, "hypotheses": len(hyps)})
+    res.confidence = float(max(0.0, min(1.0, (ev["fitness"] - conf.min_fitness) / max(1 - conf.min_fitness, 1e-6)))
+                           * max(0.0, 1.0 - ev["violation"] / max(conf.max_violation, 1e-6) / 2))
+    if ev["fitness"] < conf.min_fitness:
+        res.reason = f"depth does not fit the keyframes (fitness {ev['fitness']:.2f} < {conf.min_fitness:.2f})"
+    elif not ev["rmse"] <= conf.max_rmse:
+        res.reason = f"high depth residual ({ev['rmse'] * 100:.1f} cm > {conf.max_rmse * 100:.1f} cm)"
+    elif ev["violation"] > conf.max_violation:
+        res.reason = f"depth crosses keyframe free space ({ev['violation']:.2f} > {conf.max_violation:.2f})"
+    elif ev["constraint"] < conf.min_constraint:
+        res.reason = f"geometry leaves the pose unconstrained ({ev['constraint']:.3f} < {conf.min_constraint:.3f})"
+    else:
+        res.ok = True
+    return res
+
+
+def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
+                conf: IcpConfig | None = None) -> np.ndarray | None:
+    """Fine-level point-to-plane ICP from a pose that is already close (e.g. from features)."""
+    conf = conf or IcpConfig()
+    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
+    if not targets or query_depth is None:
+        return None
+    rng = np.random.default_rng(conf.seed)
+    src = _subsample(query_points(query_depth, intrinsics, conf.strides[-1], conf.max_range), conf.max_points, rng)
+    if len(src) < 50:
+        return None
+    return align(src, targets, T_init, conf.thresholds[-1], conf.iterations[-1], conf.huber)

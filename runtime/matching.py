@@ -1,0 +1,60 @@
+"""Descriptor matching: mutual nearest neighbours with Lowe's ratio test, vectorised NumPy.
+
+Float descriptors (unit L2) are compared by one matrix product (squared distance = 2 - 2 cos);
+binary descriptors (uint8 packed bits) by Hamming distance, also one matrix product of the unpacked
+bits (``popcount(a xor b) = |a| + |b| - 2 a.b``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .features import Features
+
+_EMPTY = np.zeros((0, 2), dtype=np.int64)
+
+
+def distance_matrix(dq: np.ndarray, dk: np.ndarray) -> np.ndarray:
+    """(Nq, Nk) descriptor distances: Euclidean for unit float vectors, Hamming bits for uint8."""
+    if dq.dtype == np.uint8 or dk.dtype == np.uint8:
+        if dq.dtype != dk.dtype or dq.shape[1] != dk.shape[1]:
+            raise ValueError("cannot match binary descriptors against float ones or of another size")
+        bq = np.unpackbits(dq, axis=1).astype(np.float32)
+        bk = np.unpackbits(dk, axis=1).astype(np.float32)
+        return bq.sum(1)[:, None] + bk.sum(1)[None, :] - 2.0 * (bq @ bk.T)
+    if dq.shape[1] != dk.shape[1]:
+        raise ValueError(f"descriptor sizes differ: {dq.shape[1]} vs {dk.shape[1]}")
+    sim = dq.astype(np.float32, copy=False) @ dk.astype(np.float32, copy=False).T
+    return np.sqrt(np.maximum(2.0 - 2.0 * sim, 0.0))
+
+
+def match_descriptors(dq: np.ndarray, dk: np.ndarray, ratio: float = 0.9,
+                      max_distance: float | None = None) -> np.ndarray:
+    """(M, 2) index pairs (query, keyframe): mutual nearest neighbours passing the ratio test.
+
+    A pair (i, j) is kept when j is i's nearest neighbour, i is j's nearest neighbour, and the
+    distance to j is below ``ratio`` times the distance to i's second-nearest neighbour (with a
+    single keyframe descriptor there is no second neighbour and the test passes). ``ratio >= 1``
+    turns the ratio test off; ``max_distance`` optionally bounds the distance itself.
+    """
+    nq, nk = len(dq), len(dk)
+    if nq == 0 or nk == 0:
+        return _EMPTY.copy()
+    D = distance_matrix(dq, dk)
+    nn = np.argmin(D, axis=1)
+    rows = np.arange(nq)
+    d1 = D[rows, nn]
+    mutual = np.argmin(D, axis=0)[nn] == rows
+    keep = mutual
+    if ratio < 1.0 and nk > 1:
+        d2 = np.partition(D, 1, axis=1)[:, 1]   # ties with the nearest fail the test, as they should
+        keep = keep & (d1 < ratio * d2)
+    if max_distance is not None:
+        keep = keep & (d1 <= max_distance)
+    qi = rows[keep]
+    return np.stack([qi, nn[keep]], axis=1).astype(np.int64)
+
+
+def match_mutual(fq: Features, fk: Features, ratio: float = 0.9,
+                 max_distance: float | None = None) -> np.ndarray:
+    """Mutual nearest-neighbour + ratio-test matches between two ``Features`` (see match_descriptors)."""
+    return match_descriptors(fq.descriptors, fk.descriptors, ratio=ratio, max_distance=max_distance)

@@ -1,0 +1,344 @@
+"""Pose from retrieved keyframes: pooled matches, RANSAC-Kabsch (or PnP), refinement, an honest gate.
+
+``estimate_pose(query_feats, query_depth, intrinsics, candidates, conf)`` turns the query's local
+features and depth plus the top-k retrieved keyframes (``KeyframeView``: features with world-frame
+3D points, and optionally a small depth image for ICP) into a ``PoseEstimate``:
+
+1. match the query against each of the first ``conf.topk`` candidates (mutual NN + ratio test),
+   keep matches whose keyframe point has valid 3D, pool them;
+2. lift the matched query keypoints with the query depth (keypoints on depth edges or holes are
+   rejected by ``geometry.lift_keypoints``); with enough 3D points: RANSAC-Kabsch with a metric
+   threshold and least-squares refit, giving T_wc (query camera -> world); otherwise PnP-RANSAC
+   (``cv2.solvePnPRansac``) on the 2D-3D matches;
+3. optional refinement (``conf.refine``): Levenberg-Marquardt on the reprojection error of the
+   inliers (``"pnp"``) and/or point-to-plane ICP of the query depth against the candidates' depth
+   (``"icp"``);
+4. the gate: a pose is reported (``ok``) only when its evidence passes every test of
+   ``conf`` (inliers, inlier ratio, spread of the inliers, residual, agreement with the candidate
+   keyframes); otherwise ``ok`` is False and ``reason`` says which test failed;
+5. when colour features give nothing usable and the query has depth, depth-only ICP against the
+   candidates' depth (``icp.localize_depth``) with its own fitness gate (``method == "icp"``).
+
+All thresholds are data (``PoseConfig``); their defaults and how they were calibrated (on the map
+frames, never on benchmark queries) are in docs/pose.md.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics
+from .features import Features
+from .geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
+from .icp import IcpConfig, localize_depth, refine_pose
+from .matching import match_mutual
+
+
+@dataclass
+class KeyframeView:
+    """What the pose stage needs of one retrieved keyframe."""
+    name: str
+    T_wc: np.ndarray                     # 4x4 camera-to-world
+    features: Features                   # local features in the keyframe's image
+    points_w: np.ndarray                 # (N, 3) world-frame 3D point of each keypoint
+    valid: np.ndarray                    # (N,) bool: the keypoint had valid depth
+    depth: np.ndarray | None = None      # small depth image (metres, 0 = invalid), e.g. 160x120
+    depth_intrinsics: Intrinsics | None = None   # intrinsics of ``depth`` at its resolution
+    cache: dict = field(default_factory=dict, repr=False, compare=False)   # ICP target, computed once
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    method: str = "auto"                 # auto (features, ICP fallback) | features | icp
+    topk: int = 5                        # candidates pooled
+    ratio: float = 0.9                   # Lowe ratio for float descriptors
+    ratio_binary: float = 0.9            # ... for binary (Hamming) descriptors
+    # 3D-3D
+    threshold: float = 0.05              # RANSAC-Kabsch inlier threshold (metres)
+    ransac_confidence: float = 0.9999
+    max_iterations: int = 2000
+    seed: int = 0
+    min_depth_points: int = 12           # fewer lifted query keypoints -> PnP
+    # 2D-3D fallback
+    pnp_reprojection_px: float = 6.0
+    pnp_iterations: int = 1000
+    # refinement: "" | "pnp" | "icp" | "pnp+icp"
+    refine: str = ""
+    # gate (calibrated on map frames, docs/pose.md)
+    min_correspondences: int = 8
+    min_inliers: int = 12                # unique query keypoints among the inliers
+    min_inlier_ratio: float = 0.10       # inliers / pooled correspondences
+    min_spread: float = 0.10             # metres: 2nd principal std of the inlier 3D points
+    max_rmse: float = 0.035              # metres (kabsch) ; pnp_max_rmse_px for PnP
+    pnp_min_inliers: int = 20
+    pnp_max_rmse_px: float = 3.0
+    max_keyframe_distance: float = 1.5   # metres from the nearest supporting keyframe
+    max_keyframe_angle: float = 60.0     # degrees from the nearest supporting keyframe
+    icp: IcpConfig = field(default_factory=IcpConfig)
+
+
+@dataclass
+class PoseEstimate:
+    ok: bool
+    T_wc: np.ndarray | None              # the reported pose (None unless ok)
+    reason: str = ""                     # "" when ok, otherwise why not
+    confidence: float = 0.0
+    inliers: int = 0                     # unique query keypoints in the inlier set (ICP: inlier points)
+    num_correspondences: int = 0
+    method: str = ""                     # kabsch | pnp | icp
+    T_attempt: np.ndarray | None = None  # the pose that was tested, also when the gate rejected it
+    inlier_ratio: float = 0.0
+    rmse: float = float("nan")           # metres (kabsch, icp) or pixels (pnp)
+    spread: float = 0.0
+    support: dict = field(default_factory=dict)    # keyframe name -> inlier count
+    timings: dict = field(default_factory=dict)    # stage -> milliseconds
+    details: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- correspondences
+
+
+def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig):
+    """Matches against each candidate, pooled: (query index, world point, candidate index) arrays."""
+    qi, Xw, ci = [], [], []
+    ratio = conf.ratio_binary if query_feats.binary else conf.ratio
+    for c, kf in enumerate(candidates):
+        if len(kf.features) == 0:
+            continue
+        m = match_mutual(query_feats, kf.features, ratio=ratio)
+        if len(m) == 0:
+            continue
+        m = m[np.asarray(kf.valid, bool)[m[:, 1]]]
+        qi.append(m[:, 0])
+        Xw.append(np.asarray(kf.points_w, np.float64)[m[:, 1]])
+        ci.append(np.full(len(m), c))
+    if not qi:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64)
+    return np.concatenate(qi), np.concatenate(Xw), np.concatenate(ci)
+
+
+def inlier_spread(points: np.ndarray) -> float:
+    """Second principal standard deviation (metres): small for a point blob or a line of points."""
+    if len(points) < 3:
+        return 0.0
+    ev = np.linalg.eigvalsh(np.cov(np.asarray(points, np.float64).T))
+    return float(math.sqrt(max(ev[1], 0.0)))
+
+
+def _keyframe_agreement(T_wc: np.ndarray, candidates, support_idx) -> tuple[float, float]:
+    """Distance (m) and angle (deg) from T_wc to the nearest keyframe that supplied inliers."""
+    best_d, best_a = float("inf"), float("inf")
+    for c in support_idx:
+        Tk = candidates[c].T_wc
+        d = float(np.linalg.norm(Tk[:3, 3] - T_wc[:3, 3]))
+        if d < best_d:
+            best_d, best_a = d, rotation_error_deg(T_wc, Tk)
+    return best_d, best_a
+
+
+def confidence_from_evidence(inliers: int, inlier_ratio: float, spread: float, conf: PoseConfig) -> float:
+    """A score in [0, 1) that grows with the inlier count, the inlier ratio and the spread.
+
+    Each term is 1 - exp(-x / scale) with its scale at the gate threshold, so a pose just at every
+    threshold scores about 0.25 and one with three times the evidence on each about 0.86.
+    """
+    a = 1.0 - math.exp(-inliers / max(conf.min_inliers, 1))
+    b = 1.0 - math.exp(-inlier_ratio / max(conf.min_inlier_ratio, 1e-6))
+    s = 1.0 - math.exp(-spread / max(conf.min_spread, 1e-6))
+    return float(a * b * s)
+
+
+# --------------------------------------------------------------------------- solvers
+
+
+def _solve_kabsch(P, Q, conf: PoseConfig):
+    res = ransac_kabsch(P, Q, threshold=conf.threshold, confidence=conf.ransac_confidence,
+                        max_iterations=conf.max_iterations, seed=conf.seed)
+    if res is None:
+        return None, None, float("nan")
+    return res.T, res.inliers, res.rmse
+
+
+def _solve_pnp(Xw, uv, intr: Intrinsics, conf: PoseConfig):
+    if len(Xw) < 6:
+        return None, None, float("nan")
+    K = intr.K
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        np.ascontiguousarray(Xw, np.float64), np.ascontiguousarray(uv, np.float64), K, None,
+        iterationsCount=conf.pnp_iterations, reprojectionError=conf.pnp_reprojection_px,
+        confidence=0.9999, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok or inl is None or len(inl) < 4:
+        return None, None, float("nan")
+    mask = np.zeros(len(Xw), bool)
+    mask[inl.ravel()] = True
+    rvec, tvec = cv2.solvePnPRefineLM(Xw[mask], uv[mask], K, None, rvec, tvec)
+    T_cw = se3(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    err = _reprojection_errors(T_cw, Xw, uv, intr)
+    mask = err < conf.pnp_reprojection_px
+    rmse = float(np.sqrt(np.mean(err[mask] ** 2))) if mask.any() else float("nan")
+    return inv_se3(T_cw), mask, rmse
+
+
+def _reprojection_errors(T_cw, Xw, uv, intr: Intrinsics) -> np.ndarray:
+    Xc = transform(T_cw, Xw)
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intr.fx * Xc[:, 0] / z + intr.cx
+        v = intr.fy * Xc[:, 1] / z + intr.cy
+    e = np.hypot(u - uv[:, 0], v - uv[:, 1])
+    return np.where(z > 1e-6, e, np.inf)
+
+
+def _refine_pnp(T_wc, Xw, uv, intr: Intrinsics):
+    """LM on the reprojection error of the inlier 2D-3D matches, from T_wc."""
+    T_cw = inv_se3(T_wc)
+    rvec = cv2.Rodrigues(T_cw[:3, :3])[0]
+    tvec = T_cw[:3, 3].reshape(3, 1).copy()
+    rvec, tvec = cv2.solvePnPRefineLM(np.ascontiguousarray(Xw, np.float64),
+                                      np.ascontiguousarray(uv, np.float64), intr.K, None, rvec, tvec)
+    return inv_se3(se3(cv2.Rodrigues(rvec)[0], tvec.ravel()))
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, intrinsics: Intrinsics,
+                  candidates, conf: PoseConfig | None = None) -> PoseEstimate:
+    """The query camera's pose T_wc from its features/depth and the retrieved keyframes (see module doc)."""
+    conf = conf or PoseConfig()
+    if conf.method not in ("auto", "features", "icp"):
+        raise ValueError(f"PoseConfig.method must be auto, features or icp, got {conf.method!r}")
+    cands = list(candidates)[: max(conf.topk, 1)]
+    timings: dict = {}
+    if query_depth is not None:
+        query_depth = np.asarray(query_depth, np.float32)
+        if query_depth.shape != (intrinsics.height, intrinsics.width):
+            raise ValueError(f"query depth is {query_depth.shape[1]}x{query_depth.shape[0]}, "
+                             f"intrinsics say {intrinsics.width}x{intrinsics.height}")
+    if not cands:
+        return PoseEstimate(False, None, reason="no candidate keyframes", timings=timings)
+
+    est = None
+    if conf.method in ("auto", "features") and query_feats is not None and len(query_feats) > 0:
+        est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings)
+        if est.ok:
+            return est
+    if conf.method in ("auto", "icp") and _icp_possible(query_depth, cands):
+        t0 = time.perf_counter()
+        init = None
+        if est is not None and est.T_attempt is not None and est.inliers >= conf.icp.min_feature_inliers_as_seed:
+            init = [est.T_attempt]
+        r = localize_depth(query_depth, intrinsics, cands, conf.icp, extra_hypotheses=init)
+        timings["icp"] = (time.perf_counter() - t0) * 1e3
+        icp_est = PoseEstimate(
+            r.ok, r.T_wc if r.ok else None, reason=r.reason, confidence=r.confidence,
+            inliers=r.inliers, num_correspondences=r.num_points, method="icp", T_attempt=r.T_wc,
+            inlier_ratio=r.fitness, rmse=r.rmse, timings=timings, details=r.details)
+        if icp_est.ok or est is None:
+            if not icp_est.ok and est is None and query_feats is not None and len(query_feats) == 0:
+                icp_est.reason = f"no local features; depth-only: {r.reason}"
+            return icp_est
+        est.reason = f"{est.reason}; depth-only: {r.reason}"
+        est.details["icp"] = r.details
+        return est
+    if est is None:
+        if query_feats is None or len(query_feats) == 0:
+            why = "no local features in the query"
+        else:
+            why = "no usable method"
+        if conf.method != "features" and not _icp_possible(query_depth, cands):
+            why += " and no depth for depth-only ICP"
+        return PoseEstimate(False, None, reason=why, timings=timings)
+    return est
+
+
+def _icp_possible(query_depth, cands) -> bool:
+    return (query_depth is not None and bool((query_depth > 0).any())
+            and any(c.depth is not None and c.depth_intrinsics is not None for c in cands))
+
+
+def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings) -> PoseEstimate:
+    t0 = time.perf_counter()
+    qi, Xw, ci = pool_correspondences(query_feats, cands, conf)
+    t1 = time.perf_counter()
+    timings["match"] = (t1 - t0) * 1e3
+    n = len(qi)
+    base = dict(num_correspondences=n, timings=timings)
+    if n < conf.min_correspondences:
+        return PoseEstimate(False, None, reason=f"too few matches ({n} < {conf.min_correspondences})",
+                            method="kabsch" if query_depth is not None else "pnp", **base)
+    uv = query_feats.keypoints[qi].astype(np.float64)
+    use_3d = False
+    if query_depth is not None:
+        Pq, vq = lift_keypoints(uv, query_depth, intr)
+        use_3d = int(vq.sum()) >= conf.min_depth_points
+    if use_3d:
+        method = "kabsch"
+        T, inl_sub, rmse = _solve_kabsch(Pq[vq], Xw[vq], conf)
+        inl = np.zeros(n, bool)
+        if T is not None:
+            inl[np.flatnonzero(vq)[inl_sub]] = True
+    else:
+        method = "pnp"
+        T, inl, rmse = _solve_pnp(Xw, uv, intr, conf)
+    t2 = time.perf_counter()
+    timings[method] = (t2 - t1) * 1e3
+    if T is None:
+        return PoseEstimate(False, None, reason="no consistent pose (RANSAC found no inlier set)",
+                            method=method, **base)
+    if "pnp" in conf.refine and inl.sum() >= 6:
+        T = _refine_pnp(T, Xw[inl], uv[inl], intr)
+    if "icp" in conf.refine and _icp_possible(query_depth, cands):
+        r = refine_pose(query_depth, intr, cands, T, conf.icp)
+        if r is not None:
+            T = r
+    if conf.refine:
+        timings["refine"] = (time.perf_counter() - t2) * 1e3
+    return _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf, base)
+
+
+def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: PoseConfig, base) -> PoseEstimate:
+    n = len(qi)
+    uniq = int(len(np.unique(qi[inl])))
+    ratio = uniq / max(len(np.unique(qi)), 1)
+    if method == "kabsch":
+        Pq, _ = lift_keypoints(uv[inl], query_depth, intr)
+        spread = inlier_spread(Pq)
+    else:
+        spread = inlier_spread(transform(inv_se3(T), Xw[inl]))
+    support_idx, counts = np.unique(ci[inl], return_counts=True)
+    support = {cands[c].name: int(k) for c, k in zip(support_idx, counts)}
+    d_kf, a_kf = _keyframe_agreement(T, cands, support_idx)
+    confidence = confidence_from_evidence(uniq, ratio, spread, conf)
+    est = PoseEstimate(False, None, confidence=confidence, inliers=uniq, method=method, T_attempt=T,
+                       inlier_ratio=ratio, rmse=rmse, spread=spread, support=support,
+                       details={"keyframe_distance": d_kf, "keyframe_angle": a_kf}, **base)
+    min_inl = conf.min_inliers if method == "kabsch" else conf.pnp_min_inliers
+    if uniq < min_inl:
+        est.reason = f"low inliers ({uniq} < {min_inl})"
+    elif ratio < conf.min_inlier_ratio:
+        est.reason = f"low inlier ratio ({ratio:.2f} < {conf.min_inlier_ratio:.2f})"
+    elif spread < conf.min_spread:
+        est.reason = f"inliers too concentrated ({spread:.3f} m < {conf.min_spread:.3f} m)"
+    elif method == "kabsch" and not rmse <= conf.max_rmse:
+        est.reason = f"high residual ({rmse * 100:.1f} cm > {conf.max_rmse * 100:.1f} cm)"
+    elif method == "pnp" and not rmse <= conf.pnp_max_rmse_px:
+        est.reason = f"high reprojection error ({rmse:.1f} px > {conf.pnp_max_rmse_px:.1f} px)"
+    elif d_kf > conf.max_keyframe_distance or a_kf > conf.max_keyframe_angle:
+        est.reason = (f"pose disagrees with its supporting keyframes ({d_kf:.2f} m, {a_kf:.0f} deg from "
+                      f"the nearest)")
+    else:
+        est.ok = True
+        est.T_wc = T
+    return est
+
+
+def with_overrides(conf: PoseConfig, **kw) -> PoseConfig:
+    """A copy of ``conf`` with some fields changed (``icp`` may be given as a dict of its fields)."""
+    if isinstance(kw.get("icp"), dict):
+        kw["icp"] = replace(conf.icp, **kw["icp"])
+    return replace(conf, **kw)
