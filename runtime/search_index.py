@@ -1,0 +1,119 @@
+"""Nearest-keyframe search over the fused global descriptors, exact (NumPy) or approximate (FAISS).
+
+The Net-AF distance ``alpha*||q_rgb - f_rgb|| + (1-alpha)*||q_depth - f_depth||`` is not one inner
+product, but on L2-normalised descriptors its two terms are monotone in ``q_rgb.f_rgb`` and
+``q_depth.f_depth``. The approximate backends therefore index the concatenation ``[f_rgb, f_depth]``
+and search it with the query ``[alpha*q_rgb, (1-alpha)*q_depth]`` (inner product), which a
+per-query alpha needs no re-indexing for; the ``rerank`` best candidates are then re-ranked with
+the exact Net-AF distance. Below ``FAISS_MIN_KEYFRAMES`` keyframes the exact NumPy search is as fast
+and is used; above it FAISS is used when installed (the ``faiss`` extra).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .retrieval import fused_distances, topk
+
+# Measured with `reloc-bench scale` (BENCHMARKS.md): below this, NumPy brute force is as fast.
+FAISS_MIN_KEYFRAMES = 20_000
+BACKENDS = ("auto", "numpy", "faiss-flat", "faiss-ivf", "faiss-hnsw")
+
+
+def have_faiss() -> bool:
+    try:
+        import faiss  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class FusedIndex:
+    """Top-k keyframes by Net-AF distance over (N, D_rgb) and (N, D_depth) L2-normalised matrices."""
+
+    def __init__(self, map_rgb: np.ndarray, map_depth: np.ndarray, backend: str = "auto",
+                 rerank: int = 64, nlist: int | None = None, nprobe: int = 16, hnsw_m: int = 32,
+                 ef_search: int = 128, seed: int = 0, threads: int | None = None):
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown search backend {backend!r}; one of {', '.join(BACKENDS)}")
+        # The exact backend multiplies float32 matrices; the FAISS backends keep their own float32
+        # copy and re-rank a few rows from these, which may then be float16 (half the memory).
+        keep = np.float32 if backend in ("auto", "numpy") else None
+        self.map_rgb = np.ascontiguousarray(map_rgb, dtype=keep)
+        self.map_depth = np.ascontiguousarray(map_depth, dtype=keep)
+        if len(self.map_rgb) != len(self.map_depth):
+            raise ValueError("RGB and depth descriptor matrices have different numbers of keyframes")
+        n = len(self.map_rgb)
+        if backend == "auto":
+            backend = "faiss-ivf" if n >= FAISS_MIN_KEYFRAMES and have_faiss() else "numpy"
+        self.backend = backend
+        self.rerank = int(rerank)
+        self._index = None
+        if backend != "numpy":
+            self._index = _build_faiss(self.map_rgb, self.map_depth, backend, nlist, nprobe,
+                                       hnsw_m, ef_search, seed, threads)
+
+    def __len__(self) -> int:
+        return len(self.map_rgb)
+
+    def search(self, q_rgb: np.ndarray, q_depth: np.ndarray, alpha, k: int = 5) -> tuple[np.ndarray, np.ndarray]:
+        """(distances, indices) of the k nearest keyframes, nearest first; rows for a batch of queries."""
+        single = np.ndim(q_rgb) == 1
+        qr = np.atleast_2d(np.asarray(q_rgb, dtype=np.float32))
+        qd = np.atleast_2d(np.asarray(q_depth, dtype=np.float32))
+        a = np.broadcast_to(np.asarray(alpha, dtype=np.float32), (len(qr),))
+        if self._index is None:
+            d = fused_distances(qr, qd, self.map_rgb, self.map_depth, a)
+            idx = topk(d, k)
+            dist = np.take_along_axis(d, idx, axis=1)
+        else:
+            q = np.hstack([a[:, None] * qr, (1 - a)[:, None] * qd]).astype(np.float32)
+            _, cand = self._index.search(q, max(self.rerank, k))
+            dist = np.full((len(qr), k), np.inf, np.float32)
+            idx = np.full((len(qr), k), -1, np.int64)
+            for i in range(len(qr)):
+                c = cand[i][cand[i] >= 0]
+                d = fused_distances(qr[i], qd[i], self.map_rgb[c], self.map_depth[c], float(a[i]))
+                o = topk(d, k)
+                dist[i, :len(o)], idx[i, :len(o)] = d[o], c[o]
+        return (dist[0], idx[0]) if single else (dist, idx)
+
+    def nbytes(self) -> int:
+        """Memory of the descriptors plus, for FAISS, an estimate of the index's own storage."""
+        base = self.map_rgb.nbytes + self.map_depth.nbytes
+        if self._index is None:
+            return base
+        import faiss
+        return base + int(faiss.serialize_index(self._index).nbytes)
+
+
+def _build_faiss(map_rgb, map_depth, backend: str, nlist, nprobe, hnsw_m, ef_search, seed, threads,
+                 chunk: int = 65536):
+    try:
+        import faiss
+    except ImportError:
+        raise RuntimeError(f"search backend {backend!r} needs FAISS: pip install 'rgbd-reloc[faiss]'") from None
+    if threads:
+        faiss.omp_set_num_threads(int(threads))
+    n, d = len(map_rgb), map_rgb.shape[1] + map_depth.shape[1]
+
+    def rows(lo, hi):
+        return np.hstack([map_rgb[lo:hi], map_depth[lo:hi]]).astype(np.float32)
+    if backend == "faiss-flat":
+        index = faiss.IndexFlatIP(d)
+    elif backend == "faiss-hnsw":
+        index = faiss.IndexHNSWFlat(d, int(hnsw_m), faiss.METRIC_INNER_PRODUCT)
+        index.hnsw.efConstruction = 80
+        index.hnsw.efSearch = int(ef_search)
+    else:
+        nlist = int(nlist or max(16, min(4096, round(4 * np.sqrt(n)))))
+        quantizer = faiss.IndexFlatIP(d)
+        index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_INNER_PRODUCT)
+        rng = np.random.default_rng(seed)
+        pick = np.sort(rng.choice(n, size=min(n, 64 * nlist), replace=False))
+        train = np.hstack([map_rgb[pick], map_depth[pick]]).astype(np.float32)
+        index.cp.seed = int(seed)
+        index.train(train)
+        index.nprobe = int(min(nprobe, nlist))
+    for lo in range(0, n, chunk):
+        index.add(rows(lo, min(n, lo + chunk)))
+    return index
