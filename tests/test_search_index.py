@@ -45,7 +45,8 @@ def test_faiss_backends_recall_against_exact(data, backend):
 
 def test_auto_backend_switches_above_the_stated_size(data):
     M_rgb, M_dep, *_ = data
-    assert FusedIndex(M_rgb, M_dep).backend == "numpy"
-    assert len(M_rgb) < FAISS_MIN_KEYFRAMES
+    assert FusedIndex(M_rgb[:5000], M_dep[:5000]).backend == "numpy"
+    big = np.repeat(M_rgb[:1000], FAISS_MIN_KEYFRAMES // 1000, axis=0)
+    assert FusedIndex(big, big, nlist=16).backend == "faiss-ivf"
     with pytest.raises(ValueError, match="unknown search backend"):
         FusedIndex(M_rgb, M_dep, backend="annoy")
