@@ -1,0 +1,72 @@
+"""Latency of an exported model vs torch eager, same inputs, same run.
+
+    python -m rgbd_reloc.export.bench --model models/xfeat.onnx --threads 2 --runs 20
+
+Prints the median / p90 milliseconds of: onnxruntime dense inference, the NumPy post-processing
+(NMS, top-k, sampling) and torch eager dense inference of the same network on the same tensor.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def _time(fn, runs: int, warmup: int = 3) -> np.ndarray:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t) * 1e3)
+    return np.asarray(ts)
+
+
+def bench_xfeat(model_path, weights, image, threads: int = 2, runs: int = 20) -> dict:
+    import torch
+
+    from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor
+    from rgbd_reloc.runtime.preprocess import prepare_color
+
+    from .xfeat import XFeatDense, load_xfeat
+
+    torch.set_num_threads(threads)
+    ex = OnnxLocalExtractor(model_path, threads=threads)
+    x, _ = prepare_color(image, ex.model.meta)
+    net = XFeatDense(load_xfeat(weights)).eval()
+    xt = torch.from_numpy(x)
+
+    def torch_run():
+        with torch.inference_mode():
+            net(xt)
+
+    res = {"input": list(x.shape), "threads": threads, "runs": runs}
+    for name, fn in [("ort_dense", lambda: ex.model.run(x)), ("ort_full_extract", lambda: ex(image)),
+                     ("torch_eager_dense", torch_run)]:
+        t = _time(fn, runs)
+        res[name] = {"median_ms": round(float(np.median(t)), 2), "p90_ms": round(float(np.percentile(t, 90)), 2)}
+    return res
+
+
+def main(argv=None) -> int:
+    from rgbd_reloc.runtime.frames import open_frames
+
+    from .onnx_export import default_models_dir, shared_dir
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default=str(default_models_dir() / "xfeat.onnx"))
+    p.add_argument("--weights", default=str(shared_dir() / "weights/xfeat/xfeat.pt"))
+    p.add_argument("--frames", default=str(shared_dir() / "data/7scenes-redkitchen"),
+                   help="frame folder; its first frame is the input (640x480 for the kitchen)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--runs", type=int, default=20)
+    a = p.parse_args(argv)
+    img = open_frames(a.frames)[0].color()
+    print(json.dumps(bench_xfeat(a.model, a.weights, img, a.threads, a.runs), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
