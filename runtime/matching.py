@@ -39,14 +39,36 @@ def match_descriptors(dq: np.ndarray, dk: np.ndarray, ratio: float = 0.9,
     nq, nk = len(dq), len(dk)
     if nq == 0 or nk == 0:
         return _EMPTY.copy()
-    D = distance_matrix(dq, dk)
-    nn = np.argmin(D, axis=1)
     rows = np.arange(nq)
-    d1 = D[rows, nn]
-    mutual = np.argmin(D, axis=0)[nn] == rows
+    if dq.dtype == np.uint8 or dk.dtype == np.uint8:
+        # Hamming distances: smaller is better.
+        D = distance_matrix(dq, dk)
+        nn = np.argmin(D, axis=1)
+        d1 = D[rows, nn].copy()
+        # mutual: i is the nearest of its nearest (a column reduction; argmin over axis 0 is slow)
+        mutual = d1 <= D.min(axis=0)[nn]
+        if nk > 1:
+            D[rows, nn] = np.inf
+            d2 = D.min(axis=1)
+        else:
+            d2 = np.full(nq, np.inf)
+    else:
+        if dq.shape[1] != dk.shape[1]:
+            raise ValueError(f"descriptor sizes differ: {dq.shape[1]} vs {dk.shape[1]}")
+        # Unit vectors: work on the similarity matrix (one product), distances only for two per row.
+        S = dq.astype(np.float32, copy=False) @ dk.astype(np.float32, copy=False).T
+        nn = np.argmax(S, axis=1)
+        s1 = S[rows, nn].copy()
+        mutual = s1 >= S.max(axis=0)[nn]
+        if nk > 1:
+            S[rows, nn] = -np.inf
+            s2 = S.max(axis=1)
+        else:
+            s2 = np.full(nq, -1.0, np.float32)
+        d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
+        d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0)) if nk > 1 else np.full(nq, np.inf)
     keep = mutual
-    if ratio < 1.0 and nk > 1:
-        d2 = np.partition(D, 1, axis=1)[:, 1]   # ties with the nearest fail the test, as they should
+    if ratio < 1.0:
         keep = keep & (d1 < ratio * d2)
     if max_distance is not None:
         keep = keep & (d1 <= max_distance)

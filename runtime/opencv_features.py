@@ -74,6 +74,7 @@ class OpenCVExtractor:
     max_features: int = 2048
     normalize: bool = True
     root: bool = True                     # RootSIFT for sift/asift (ignored for orb)
+    contrast_threshold: float = 0.02      # SIFT's (OpenCV default 0.04): more keypoints on plain surfaces
     _detector: object = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
@@ -82,11 +83,13 @@ class OpenCVExtractor:
         if int(self.max_features) <= 0:
             raise ValueError(f"max_features must be positive, got {self.max_features}")
         if self.name == "sift":
-            self._detector = cv2.SIFT_create(nfeatures=int(self.max_features))
+            self._detector = cv2.SIFT_create(nfeatures=int(self.max_features),
+                                             contrastThreshold=self.contrast_threshold)
         elif self.name == "asift":
             # Fewer simulated tilts than the paper's 5 (2 tilt levels, 144 deg rotation steps):
             # the full set costs seconds per 640x480 frame on a small CPU.
-            backend = cv2.SIFT_create(nfeatures=max(int(self.max_features) // 4, 256))
+            backend = cv2.SIFT_create(nfeatures=max(int(self.max_features) // 4, 256),
+                                      contrastThreshold=self.contrast_threshold)
             self._detector = cv2.AffineFeature.create(backend, maxTilt=2, minTilt=0,
                                                       tiltStep=1.4142135623730951, rotateStepBase=72)
         else:
@@ -110,6 +113,10 @@ class OpenCVExtractor:
             return Features.empty(self.dim, binary=self.binary)
         uv = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)
         scores = np.array([k.response for k in kps], dtype=np.float32)
+        h, w = gray.shape
+        inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] <= h - 1)
+        if not inside.all():            # ASIFT maps some keypoints of warped views past the border
+            uv, scores, desc = uv[inside], scores[inside], desc[inside]
         if len(kps) > self.max_features:
             keep = np.argsort(-scores, kind="stable")[: self.max_features]
             uv, scores, desc = uv[keep], scores[keep], desc[keep]

@@ -75,7 +75,7 @@ class PoseConfig:
     min_spread: float = 0.10             # metres: 2nd principal std of the inlier 3D points
     max_rmse: float = 0.035              # metres (kabsch) ; pnp_max_rmse_px for PnP
     pnp_min_inliers: int = 20
-    pnp_max_rmse_px: float = 3.0
+    pnp_max_rmse_px: float = 4.0
     max_keyframe_distance: float = 1.5   # metres from the nearest supporting keyframe
     max_keyframe_angle: float = 60.0     # degrees from the nearest supporting keyframe
     icp: IcpConfig = field(default_factory=IcpConfig)

@@ -1,0 +1,128 @@
+"""The pose stage on real kitchen frames with ground-truth poses: Kabsch, PnP fallback, the gate."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rgbd_reloc.runtime.frames import open_frames
+from rgbd_reloc.runtime.geometry import (lift_keypoints, rotation_error_deg, rotvec_to_R, se3, transform,
+                                         translation_error)
+from rgbd_reloc.runtime.icp import downsample_depth
+from rgbd_reloc.runtime.opencv_features import make_opencv_extractor
+from rgbd_reloc.runtime.pose import KeyframeView, PoseConfig, estimate_pose, inlier_spread
+
+QUERY = 430
+NEAR = (416, 422, 438, 444)           # keyframes around the query (4-14 frames away)
+FAR = (700, 712, 724, 736)            # keyframes from another part of the kitchen (about 1.9 m away)
+
+
+@pytest.fixture(scope="module")
+def kitchen(kitchen_dir):
+    return open_frames(kitchen_dir)
+
+
+@pytest.fixture(scope="module", params=["sift", "orb"])
+def setup(request, kitchen):
+    ext = make_opencv_extractor(request.param, 2048)
+
+    def view(i):
+        fr = kitchen[i]
+        f = ext(fr.color())
+        depth = fr.depth()
+        P, valid = lift_keypoints(f.keypoints, depth, fr.intrinsics)
+        small, sintr = downsample_depth(depth, fr.intrinsics, 4)
+        return KeyframeView(fr.name, fr.pose, f, transform(fr.pose, P), valid, small, sintr)
+
+    q = kitchen[QUERY]
+    return dict(name=request.param, query=q, feats=ext(q.color()), depth=q.depth(),
+                near=[view(i) for i in NEAR], far=[view(i) for i in FAR])
+
+
+def _err(T, gt):
+    return translation_error(T, gt), rotation_error_deg(T, gt)
+
+
+def test_kabsch_pose_within_tolerance(setup):
+    q = setup["query"]
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    assert est.ok, est.reason
+    assert est.method == "kabsch" and est.reason == ""
+    te, re = _err(est.T_wc, q.pose)
+    assert te < 0.05 and re < 3.0
+    assert est.inliers >= 30 and 0 < est.confidence <= 1
+    assert est.num_correspondences >= est.inliers
+    assert set(est.support) <= {v.name for v in setup["near"]}
+    assert {"match", "kabsch"} <= set(est.timings)
+
+
+def test_pooling_beats_or_equals_the_single_nearest_keyframe(setup):
+    q = setup["query"]
+    one = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"][:1], PoseConfig())
+    pooled = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    assert pooled.inliers > one.inliers
+    assert len(pooled.support) >= 2
+
+
+def test_gate_rejects_candidates_from_elsewhere(setup):
+    q = setup["query"]
+    conf = PoseConfig(method="features")
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["far"], conf)
+    assert not est.ok and est.T_wc is None
+    assert est.reason.split(" (")[0] in ("too few matches", "low inliers", "low inlier ratio",
+                                         "inliers too concentrated", "high residual",
+                                         "no consistent pose", "pose disagrees with its supporting keyframes")
+
+
+def test_gate_rejects_elsewhere_also_with_the_depth_fallback(setup):
+    q = setup["query"]
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["far"], PoseConfig())
+    assert not est.ok and est.T_wc is None
+    assert "depth-only" in est.reason
+
+
+def test_pnp_fallback_without_query_depth(setup):
+    q = setup["query"]
+    est = estimate_pose(setup["feats"], None, q.intrinsics, setup["near"], PoseConfig())
+    assert est.method == "pnp"
+    assert est.ok, est.reason
+    te, re = _err(est.T_wc, q.pose)
+    assert te < 0.08 and re < 3.0
+
+
+def test_pnp_fallback_when_query_depth_is_too_sparse(setup):
+    q = setup["query"]
+    sparse = np.zeros_like(setup["depth"])
+    sparse[:8] = setup["depth"][:8]          # a strip of depth at the top only
+    est = estimate_pose(setup["feats"], sparse, q.intrinsics, setup["near"], PoseConfig(method="features"))
+    assert est.method == "pnp"
+    assert est.ok, est.reason
+
+
+def test_no_features_no_depth_gives_a_reason(setup):
+    q = setup["query"]
+    est = estimate_pose(setup["feats"].subset(slice(0, 0)), None, q.intrinsics, setup["near"], PoseConfig())
+    assert not est.ok and "no local features" in est.reason
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, [], PoseConfig())
+    assert not est.ok and est.reason == "no candidate keyframes"
+
+
+def test_depth_of_the_wrong_size_is_refused(setup):
+    q = setup["query"]
+    with pytest.raises(ValueError, match="intrinsics say 640x480"):
+        estimate_pose(setup["feats"], setup["depth"][:100], q.intrinsics, setup["near"], PoseConfig())
+
+
+def test_estimate_is_deterministic(setup):
+    q = setup["query"]
+    a = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    b = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    assert np.array_equal(a.T_wc, b.T_wc) and a.inliers == b.inliers
+
+
+def test_inlier_spread_is_small_for_a_line_and_large_for_a_plane():
+    rng = np.random.default_rng(0)
+    line = np.outer(rng.uniform(-1, 1, 200), [1.0, 0.5, 0.2]) + 0.001 * rng.normal(size=(200, 3))
+    plane = np.c_[rng.uniform(-0.5, 0.5, (200, 2)), np.zeros(200)]
+    plane = transform(se3(rotvec_to_R([0.3, 0.2, 0.1]), [1, 2, 3]), plane)
+    assert inlier_spread(line) < 0.01
+    assert 0.2 < inlier_spread(plane) < 0.35
