@@ -1,0 +1,126 @@
+"""reloc-map: build a relocalization map from posed RGB-D frames, and describe one.
+
+  reloc-map build FRAMES --out MAP [--features xfeat|superpoint|sift|asift|orb] [--global thumbnail|netvlad]
+                                   [--keyframe-motion METRES,DEGREES] [--max-features N]
+  reloc-map info MAP
+
+FRAMES is any readable frame directory (native, TUM RGB-D, 7-Scenes) whose frames carry
+camera-to-world poses. The map folder holds the global descriptors (RGB and depth), the local
+features and their world-frame 3D points of every keyframe, and the auto-alpha calibration.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..frames import FrameFormatError
+from ..localizer import BACKENDS, GLOBAL_KINDS, default_features, default_global
+from ..mapfile import MapFormatError, build_map, load_map
+from .common import progress
+
+
+def parse_motion(text: str | None):
+    if not text:
+        return None
+    try:
+        parts = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--keyframe-motion: expected METRES,DEGREES, got {text!r}") from None
+    if len(parts) == 1:
+        parts.append(0.0)
+    if len(parts) != 2 or min(parts) < 0:
+        raise argparse.ArgumentTypeError(f"--keyframe-motion: expected two non-negative numbers, got {text!r}")
+    return parts[0] or None, parts[1] or None
+
+
+def cmd_build(a) -> int:
+    features = a.features or default_features()
+    gkind = a.global_desc or default_global()
+    out = build_map(a.frames, a.out, features=features, global_desc=gkind, max_features=a.max_features,
+                    keyframe_motion=a.keyframe_motion, calibrate=not a.no_calibrate, calib_frames=a.calib_frames,
+                    seed=a.seed, threads=a.threads, skip_unposed=a.skip_unposed, progress=progress,
+                    log=lambda m: print(m, file=sys.stderr))
+    m = load_map(out)
+    print(f"wrote {out}: {len(m)} keyframes, features {features}, global {gkind}, "
+          f"{m.header['features']['keypoints']} keypoints ({m.header['features']['valid_points']} with depth), "
+          f"{m.header['build_seconds']:.1f} s")
+    return 0
+
+
+def describe(m) -> str:
+    h = m.header
+    intr = h["intrinsics"]
+    f = h["features"]
+    lines = [f"{m.path}", f"  format          {h['format']}", f"  keyframes       {len(m)} "
+             f"(of {h['source']['frames']} frames in {h['source']['path']})",
+             f"  resolution      {intr['width']}x{intr['height']}  fx={intr['fx']:g} fy={intr['fy']:g} "
+             f"cx={intr['cx']:g} cy={intr['cy']:g}",
+             f"  depth scale     {h['depth_scale']:g} units per metre",
+             f"  features        {f['backend']} ({f['name']}), dim {f['dim']}{' binary' if f['binary'] else ''}, "
+             f"{f['keypoints']} keypoints, {f['valid_points']} with depth, max {f['max_features']}"
+             + (f", sha256 {f['sha256'][:16]}" if f.get("sha256") else "")]
+    for role in ("rgb", "depth"):
+        g = h["global"][role]
+        lines.append(f"  global {role:<8} {g['name']} dim {g['dim']}, sha256 {g['sha256'][:16]}")
+    sel = h["keyframe_selection"]
+    lines.append(f"  selection       motion >= {sel['motion_m'] or 0} m or {sel['motion_deg'] or 0} deg")
+    cal = h["fusion"].get("auto")
+    if cal:
+        pairs = ", ".join(f"c={np.exp(x):.2g}->{y:g}" for x, y in zip(cal["log_contrast"], cal["alpha"]))
+        lines.append(f"  auto alpha      {pairs}; valid-depth reference {cal['valid_ref']:.2f} "
+                     f"({cal['samples']} calibration copies)")
+    else:
+        lines.append("  auto alpha      not calibrated")
+    t = np.asarray(m.T_wc)[:, :3, 3]
+    lines.append(f"  extent          {np.ptp(t, axis=0).round(2).tolist()} m")
+    size = sum(p.stat().st_size for p in Path(m.path).iterdir())
+    lines.append(f"  size on disk    {size / 1e6:.1f} MB")
+    return "\n".join(lines)
+
+
+def cmd_info(a) -> int:
+    print(describe(load_map(a.map)))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="reloc-map", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("build", help="build a map folder from posed frames")
+    p.add_argument("frames", help="frame directory with poses (native, TUM RGB-D or 7-Scenes)")
+    p.add_argument("--out", required=True, type=Path, help="map folder to write (replaced if it is a map)")
+    p.add_argument("--features", choices=BACKENDS, default=None,
+                   help="local feature backend (default: xfeat when its ONNX model is installed, else sift)")
+    p.add_argument("--global", dest="global_desc", choices=GLOBAL_KINDS, default=None,
+                   help="global descriptors (default: netvlad when its ONNX models are installed, else thumbnail)")
+    p.add_argument("--max-features", type=int, default=2000, help="keypoints per keyframe (default 2000)")
+    p.add_argument("--keyframe-motion", type=parse_motion, default=None, metavar="METRES,DEGREES",
+                   help="keep a frame only when it moved this far or turned this much from the last kept one "
+                        "(default: keep every frame)")
+    p.add_argument("--skip-unposed", action="store_true", help="leave out frames without a pose instead of refusing")
+    p.add_argument("--no-calibrate", action="store_true", help="skip the auto-alpha calibration")
+    p.add_argument("--calib-frames", type=int, default=40, help="keyframes degraded for the calibration (default 40)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the calibration's random choices (default 0)")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
+    p.set_defaults(fn=cmd_build)
+    p = sub.add_parser("info", help="describe a map folder")
+    p.add_argument("map", type=Path)
+    p.set_defaults(fn=cmd_info)
+    return ap
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        return a.fn(a)
+    except (FrameFormatError, MapFormatError, ValueError, FileNotFoundError, FileExistsError) as e:
+        print(f"reloc-map: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,290 @@
+"""The Python API a robot calls once per frame: load a map and its models once, then ``localize``.
+
+    loc = Localizer.from_map("kitchen.map", alpha="auto", topk=5)
+    res = loc.localize(color_bgr, depth_m, intrinsics)
+    if res.ok: use(res.pose)            # 4x4 camera-to-world
+    else:      print(res.status, res.reason)
+
+Stages: global descriptors (RGB and depth) -> Net-AF retrieval (``retrieval``) of the top-k
+keyframes -> local features of the query -> ``pose.estimate_pose`` against the retrieved keyframes'
+precomputed ``KeyframeView``s (matching, 3D-3D RANSAC-Kabsch, PnP or ICP fallbacks, confidence gate).
+A ``Localizer`` holds no global state; one lock makes ``localize`` safe to call from any thread
+(one call at a time).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics
+from .mapfile import MapMismatchError, RelocMap, check_compatible, load_map
+from .pose import KeyframeView, PoseConfig, estimate_pose
+from .retrieval import auto_alpha, query_stats
+from .search_index import FusedIndex
+
+OPENCV_BACKENDS = ("sift", "asift", "orb")
+ONNX_BACKENDS = ("xfeat", "superpoint")
+BACKENDS = ONNX_BACKENDS + OPENCV_BACKENDS
+GLOBAL_KINDS = ("thumbnail", "netvlad")
+
+
+# --------------------------------------------------------------------------- model factories
+
+
+def local_model_path(name: str) -> Path | None:
+    """The installed ONNX file of a learned local backend (models/), or None when it is not installed."""
+    from .onnx_model import default_model_path
+    try:
+        return Path(default_model_path(name))
+    except (ValueError, FileNotFoundError):
+        return None
+
+
+def default_features() -> str:
+    """``xfeat`` when its ONNX model is installed, else OpenCV ``sift``."""
+    return "xfeat" if local_model_path("xfeat") is not None else "sift"
+
+
+def make_local_extractor(name: str, max_features: int = 2000, threads: int | None = None):
+    """A ``LocalExtractor`` by backend name; each carries ``.name`` and ``.sha256`` (None for OpenCV)."""
+    name = name.lower()
+    if name in OPENCV_BACKENDS:
+        from .opencv_features import make_opencv_extractor
+        ex = make_opencv_extractor(name, max_features)
+        if not hasattr(ex, "sha256"):
+            try:
+                ex.sha256 = None
+            except AttributeError:
+                pass
+        return ex
+    if name in ONNX_BACKENDS:
+        path = local_model_path(name)
+        if path is None:
+            raise FileNotFoundError(f"local backend {name!r}: no ONNX model installed in models/ "
+                                    f"(reloc-export writes it); OpenCV backends need none: {', '.join(OPENCV_BACKENDS)}")
+        from .local_onnx import OnnxLocalExtractor
+        ex = OnnxLocalExtractor(path, top_k=max_features, threads=threads)
+        if getattr(ex, "sha256", None) is None:
+            from .onnx_model import sha256_file
+            sha = getattr(getattr(ex, "model", None), "sha256", None) or sha256_file(path)
+            try:
+                ex.sha256 = sha
+            except AttributeError:
+                pass
+        return ex
+    raise ValueError(f"unknown feature backend {name!r}; one of {', '.join(BACKENDS)}")
+
+
+def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None):
+    """The (rgb, depth) global descriptor pair: ``thumbnail`` (classical) or ``netvlad`` (ONNX models/)."""
+    if kind == "thumbnail":
+        from .thumbnail import ThumbnailDepth, ThumbnailRGB
+        return ThumbnailRGB(), ThumbnailDepth()
+    if kind == "netvlad":
+        from .global_desc import GlobalDescriptor
+        from .onnx_model import default_model_path
+        out = []
+        for k in ("global-rgb", "global-depth"):
+            p = Path(default_model_path(k))
+            if not p.is_file():
+                raise FileNotFoundError(f"{p}: the {k} ONNX model is not installed; use --global thumbnail")
+            g = GlobalDescriptor(p, threads=threads)
+            if not getattr(g, "name", None):
+                try:
+                    g.name = p.stem
+                except AttributeError:
+                    pass
+            out.append(g)
+        return tuple(out)
+    raise ValueError(f"unknown global descriptor {kind!r}; one of {', '.join(GLOBAL_KINDS)}")
+
+
+def default_global() -> str:
+    """``netvlad`` when both ONNX global models are installed, else ``thumbnail``."""
+    try:
+        from .onnx_model import default_model_path
+        if all(Path(default_model_path(k)).is_file() for k in ("global-rgb", "global-depth")):
+            import importlib.util
+            if importlib.util.find_spec(__package__ + ".global_desc") is not None:
+                return "netvlad"
+    except Exception:  # noqa: BLE001 - no models installed or the loader module is absent
+        pass
+    return "thumbnail"
+
+
+# --------------------------------------------------------------------------- the API
+
+
+def _count(x) -> int:
+    """An inlier count given as a number or as a boolean mask / index array."""
+    if x is None:
+        return 0
+    a = np.asarray(x)
+    if a.ndim == 0:
+        return int(a)
+    return int(a.sum()) if a.dtype == bool else int(a.size)
+
+
+@dataclass
+class LocalizationResult:
+    ok: bool
+    status: str                       # "ok" or "not_localized"
+    reason: str                       # why not localized ("" when ok)
+    pose: np.ndarray | None           # T_wc 4x4 in the map's world frame
+    confidence: float
+    inliers: int
+    retrieved: list[str]              # top-k keyframe names, nearest first
+    timings: dict[str, float]         # stage -> milliseconds
+    alpha: float = 0.5
+    method: str = ""
+    num_correspondences: int = 0
+    retrieval_distances: list[float] = field(default_factory=list)
+    query_stats: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"ok": self.ok, "status": self.status, "reason": self.reason,
+                "pose": None if self.pose is None else np.asarray(self.pose).round(9).tolist(),
+                "confidence": round(float(self.confidence), 4), "inliers": int(self.inliers),
+                "correspondences": int(self.num_correspondences), "method": self.method,
+                "alpha": round(float(self.alpha), 4), "retrieved": list(self.retrieved),
+                "retrieval_distances": [round(float(d), 5) for d in self.retrieval_distances],
+                "query_stats": {k: round(float(v), 4) for k, v in self.query_stats.items()},
+                "timings_ms": {k: round(float(v), 2) for k, v in self.timings.items()}}
+
+
+class Localizer:
+    """Relocalizes RGB-D frames in one map. Build with ``from_map``; call ``localize`` per frame."""
+
+    def __init__(self, rmap: RelocMap, extractor, global_rgb, global_depth, alpha=0.5, topk: int = 5,
+                 pose_config: PoseConfig | None = None, search: str = "auto"):
+        if not (alpha == "auto" or (isinstance(alpha, (int, float)) and 0.0 <= float(alpha) <= 1.0)):
+            raise ValueError(f"alpha must be 'auto' or a number in [0, 1], got {alpha!r}")
+        if int(topk) < 1:
+            raise ValueError(f"topk must be at least 1, got {topk}")
+        self.map = rmap
+        self.extractor = extractor
+        self.global_rgb, self.global_depth = global_rgb, global_depth
+        self.topk = int(topk)
+        self.calibration = rmap.header.get("fusion", {}).get("auto")
+        if alpha == "auto" and not self.calibration:
+            raise MapMismatchError(f"{rmap.path}: alpha 'auto' needs the map's calibration, and this map has none "
+                                   "(rebuild it without --no-calibrate)")
+        self.alpha = alpha
+        # The pose stage pools as many candidates as are retrieved.
+        self.pose_config = replace(pose_config if pose_config is not None else PoseConfig(), topk=self.topk)
+        self.intrinsics = rmap.intrinsics
+        small = rmap.small_intrinsics
+        # Everything a query needs from the map is made once, here.
+        self.index = FusedIndex(np.asarray(rmap.global_rgb), np.asarray(rmap.global_depth), backend=search)
+        self.views = []
+        for k in range(len(rmap)):
+            pts, valid = rmap.points(k)
+            self.views.append(KeyframeView(str(rmap.names[k]), np.asarray(rmap.T_wc[k]), rmap.features(k),
+                                           pts.astype(np.float64), valid.astype(bool), rmap.depth_m(k), small))
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_map(cls, map_path, features: str | None = None, alpha=0.5, topk: int = 5, threads: int | None = None,
+                 pose_config: PoseConfig | None = None, max_features: int | None = None,
+                 search: str = "auto") -> "Localizer":
+        """Load a map and the models it was built with; refuse it if the installed models differ.
+
+        ``features`` must name the backend the map was built with (None: take the map's).
+        """
+        rmap = load_map(map_path)
+        h = rmap.header
+        backend = h["features"]["backend"]
+        if features is not None and features.lower() != backend:
+            raise MapMismatchError(f"{map_path}: map built with {backend!r} features, asked for {features!r}; "
+                                   f"rebuild it with reloc-map build --features {features}")
+        extractor = make_local_extractor(backend, max_features=max_features or h["features"]["max_features"],
+                                         threads=threads)
+        g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=threads)
+        check_compatible(h, map_path, {"name": extractor.name, "sha256": getattr(extractor, "sha256", None)},
+                         {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256})
+        return cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search)
+
+    # ----------------------------------------------------------------- per frame
+
+    def _fit_to_map(self, color, depth, intr: Intrinsics):
+        W, H = self.intrinsics.width, self.intrinsics.height
+        if (intr.width, intr.height) == (W, H):
+            return color, depth, intr
+        if abs(intr.width / intr.height - W / H) > 0.01 * W / H:
+            raise ValueError(f"query is {intr.width}x{intr.height}, the map's frames are {W}x{H}: the aspect "
+                             "ratios differ, so the query cannot be rescaled to the map; rebuild the map "
+                             "with frames of this camera")
+        color = cv2.resize(color, (W, H), interpolation=cv2.INTER_AREA if intr.width > W else cv2.INTER_LINEAR)
+        if depth is not None:
+            depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
+        return color, depth, intr.scaled(W, H)
+
+    @staticmethod
+    def _check_inputs(color, depth, intr):
+        if not isinstance(intr, Intrinsics):
+            raise TypeError(f"intrinsics must be an Intrinsics, got {type(intr).__name__}")
+        color = np.asarray(color)
+        if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
+            raise ValueError(f"colour must be HxWx3 uint8 BGR, got {color.dtype} {color.shape}")
+        if color.shape[:2] != (intr.height, intr.width):
+            raise ValueError(f"colour is {color.shape[1]}x{color.shape[0]}, intrinsics say {intr.width}x{intr.height}")
+        if depth is not None:
+            depth = np.asarray(depth)
+            if depth.ndim != 2 or depth.shape != color.shape[:2]:
+                raise ValueError(f"depth must be HxW like the colour ({color.shape[1]}x{color.shape[0]}), "
+                                 f"got shape {depth.shape}")
+            depth = np.nan_to_num(depth.astype(np.float32, copy=False), nan=0.0, posinf=0.0, neginf=0.0)
+            depth[depth < 0] = 0.0
+        return color, depth
+
+    def query_alpha(self, stats: dict) -> float:
+        return auto_alpha(stats, self.calibration) if self.alpha == "auto" else float(self.alpha)
+
+    def retrieve(self, color_bgr, depth_m) -> tuple[np.ndarray, np.ndarray, float, dict, dict]:
+        """Top-k keyframe indices, their fused distances, alpha, the query stats and stage timings."""
+        tm = {}
+        t = time.perf_counter()
+        f_rgb = self.global_rgb(color_bgr)
+        tm["global_rgb"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        dep = depth_m if depth_m is not None else np.zeros(color_bgr.shape[:2], np.float32)
+        f_dep = self.global_depth(dep)
+        tm["global_depth"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        stats = query_stats(color_bgr, depth_m)
+        a = self.query_alpha(stats)
+        dist, idx = self.index.search(f_rgb, f_dep, a, self.topk)
+        tm["retrieval"] = (time.perf_counter() - t) * 1e3
+        return idx, dist, a, stats, tm
+
+    def localize(self, color_bgr: np.ndarray, depth_m: np.ndarray | None, intrinsics: Intrinsics) -> LocalizationResult:
+        """Pose of one RGB-D frame in the map's world frame, or ``ok=False`` with the reason."""
+        with self._lock:
+            t_all = time.perf_counter()
+            color, depth = self._check_inputs(color_bgr, depth_m, intrinsics)
+            color, depth, intr = self._fit_to_map(color, depth, intrinsics)
+            if depth is not None and not (depth > 0).any():
+                depth = None
+            idx, dist, a, stats, tm = self.retrieve(color, depth)
+            t = time.perf_counter()
+            feats = self.extractor(color)
+            tm["local_features"] = (time.perf_counter() - t) * 1e3
+            t = time.perf_counter()
+            est = estimate_pose(feats, depth, intr, [self.views[i] for i in idx], self.pose_config)
+            tm["pose"] = (time.perf_counter() - t) * 1e3
+            for k, v in (getattr(est, "timings", None) or {}).items():
+                tm[f"pose.{k}"] = float(v)
+            tm["total"] = (time.perf_counter() - t_all) * 1e3
+            ok = bool(est.ok and est.T_wc is not None)
+            return LocalizationResult(
+                ok=ok, status="ok" if ok else "not_localized", reason="" if ok else (est.reason or "rejected"),
+                pose=np.asarray(est.T_wc) if ok else None, confidence=float(est.confidence or 0.0),
+                inliers=_count(est.inliers), retrieved=[self.views[i].name for i in idx], timings=tm,
+                alpha=a, method=str(getattr(est, "method", "")), num_correspondences=int(
+                    getattr(est, "num_correspondences", 0) or 0),
+                retrieval_distances=[float(x) for x in dist], query_stats=stats)
