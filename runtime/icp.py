@@ -335,14 +335,19 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
 
 
 def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
-                conf: IcpConfig | None = None) -> np.ndarray | None:
-    """Fine-level point-to-plane ICP from a pose that is already close (e.g. from features)."""
+                conf: IcpConfig | None = None, all_levels: bool = False) -> np.ndarray | None:
+    """Point-to-plane ICP from a pose that is already close (e.g. from features): the finest level of
+    ``conf`` only, or every level coarse-to-fine with ``all_levels``. None without usable depth."""
     conf = conf or IcpConfig()
     targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
     if not targets or query_depth is None:
         return None
     rng = np.random.default_rng(conf.seed)
-    src = _subsample(query_points(query_depth, intrinsics, conf.strides[-1], conf.max_range), conf.max_points, rng)
-    if len(src) < 50:
-        return None
-    return align(src, targets, T_init, conf.thresholds[-1], conf.iterations[-1], conf.huber)
+    lv = range(len(conf.strides)) if all_levels else [len(conf.strides) - 1]
+    T = np.asarray(T_init, np.float64)
+    for i in lv:
+        src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range), conf.max_points, rng)
+        if len(src) < 50:
+            return None
+        T = align(src, targets, T, conf.thresholds[i], conf.iterations[i], conf.huber)
+    return T
