@@ -67,7 +67,7 @@ CONFS = {
     # training scenes for the global descriptors: two query walks per room
     "train": SceneConfig(map_frames=300, query_frames=100, queries=2),
     # the embedded demo (runtime/demo/scene): small, JPEG colour, query walks close to the map
-    "demo": SceneConfig(width=320, height=240, fx=262.5, fy=262.5, map_frames=60, query_frames=20,
+    "demo": SceneConfig(width=320, height=240, fx=262.5, fy=262.5, map_frames=40, query_frames=16,
                         query_spread=0.5, color_ext=".jpg", jpeg_quality=90, png_compression=9),
     # tiny and exact, for tests
     "test": SceneConfig(width=160, height=120, fx=131.25, fy=131.25, map_frames=12, query_frames=6,
