@@ -64,12 +64,15 @@ def trajectory_plot(gt: dict, est: dict, keyframes: np.ndarray | None = None, si
     ax0, ax1 = _plane_axes(allp)
     lo, hi = allp[:, [ax0, ax1]].min(0), allp[:, [ax0, ax1]].max(0)
     margin = 40
-    scale = (size - 2 * margin) / max(float((hi - lo).max()), 1e-6)
-    img = np.full((size, size, 3), 255, np.uint8)
+    ext = np.maximum(hi - lo, 1e-6)
+    scale = (size - 2 * margin) / float(ext.max())
+    width = int(round(ext[0] * scale)) + 2 * margin
+    height = max(int(round(ext[1] * scale)) + 2 * margin + 60, 260)
+    img = np.full((height, max(width, 420), 3), 255, np.uint8)
 
     def px(p):
         q = (p[[ax0, ax1]] - lo) * scale + margin
-        return int(round(q[0])), int(round(size - q[1]))
+        return int(round(q[0])), int(round(height - 30 - q[1]))
 
     for p in kf:
         cv2.circle(img, px(p), 2, GRAY, -1, cv2.LINE_AA)
@@ -85,7 +88,7 @@ def trajectory_plot(gt: dict, est: dict, keyframes: np.ndarray | None = None, si
         cv2.circle(img, (20, 20 + 20 * i), 5, c, -1, cv2.LINE_AA)
         cv2.putText(img, text, (32, 25 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, BLACK, 1, cv2.LINE_AA)
     cv2.putText(img, f"{title}  ({axes[ax0]} right, {axes[ax1]} up, 1 m = {scale:.0f} px)",
-                (20, size - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, BLACK, 1, cv2.LINE_AA)
+                (20, height - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, BLACK, 1, cv2.LINE_AA)
     return img
 
 

@@ -1,0 +1,106 @@
+"""The Localizer API on a small real kitchen split: success rates, rescaled queries, bad input."""
+from __future__ import annotations
+
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from rgbd_reloc.runtime.frames import FrameSource, open_frames
+from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error
+from rgbd_reloc.runtime.localizer import Localizer
+from rgbd_reloc.runtime.mapfile import MapMismatchError, build_map
+
+MAP_IDX = range(0, 150, 5)      # 30 keyframes
+QUERY_IDX = range(2, 150, 15)   # 10 queries, each 2 frames from a keyframe (kitchen-easy's spacing)
+
+
+def _subset(src, indices) -> FrameSource:
+    by = {f.index: f for f in src}
+    return FrameSource(src.root, src.layout, [by[i] for i in indices], src.intrinsics, src.depth_scale)
+
+
+@pytest.fixture(scope="module")
+def kitchen(kitchen_dir, tmp_path_factory):
+    src = open_frames(kitchen_dir)
+    path = tmp_path_factory.mktemp("loc") / "kitchen.map"
+    build_map(_subset(src, MAP_IDX), path, features="xfeat", max_features=1024, calib_frames=10)
+    return src, path
+
+
+@pytest.fixture(scope="module")
+def localizer(kitchen):
+    return Localizer.from_map(kitchen[1], alpha="auto", topk=3)
+
+
+def _ok(res, gt, t=0.05, r=5.0) -> bool:
+    return res.ok and translation_error(res.pose, gt) <= t and rotation_error_deg(res.pose, gt) <= r
+
+
+def test_localizes_real_kitchen_queries(kitchen, localizer):
+    src, _ = kitchen
+    queries = [src[i] for i in QUERY_IDX]
+    results = [localizer.localize(q.color(), q.depth(), q.intrinsics) for q in queries]
+    success = sum(_ok(r, q.pose) for r, q in zip(results, queries))
+    reported = [r for r in results if r.ok]
+    assert success >= 9, [(r.status, r.reason) for r in results]
+    assert all(_ok(r, q.pose, 0.10, 10.0) for r, q in zip(results, queries) if r.ok)  # nothing wildly wrong
+    assert len(reported) >= 9
+    r = results[0]
+    assert r.status == "ok" and r.reason == "" and r.inliers >= 12 and 0 < r.confidence <= 1
+    assert len(r.retrieved) == 3 and r.retrieved[0].startswith("frame-")
+    assert {"global_rgb", "global_depth", "retrieval", "local_features", "pose", "total"} <= set(r.timings)
+    assert 0.0 <= r.alpha <= 1.0
+    # The nearest retrieved keyframe of a query 2 frames from a keyframe is that keyframe or its neighbour.
+    near = sum(abs(int(r.retrieved[0][-6:]) - q.index) <= 7 for r, q in zip(results, queries))
+    assert near >= 8
+
+
+def test_rescales_a_smaller_query_and_refuses_another_aspect(kitchen, localizer):
+    src, _ = kitchen
+    q = src[QUERY_IDX[3]]
+    small_intr = q.intrinsics.scaled(320, 240)
+    color = cv2.resize(q.color(), (320, 240), interpolation=cv2.INTER_AREA)
+    depth = cv2.resize(q.depth(), (320, 240), interpolation=cv2.INTER_NEAREST)
+    r = localizer.localize(color, depth, small_intr)
+    assert _ok(r, q.pose, 0.08, 8.0), (r.status, r.reason)
+    wide = q.intrinsics.scaled(640, 360)
+    with pytest.raises(ValueError, match="aspect"):
+        localizer.localize(np.zeros((360, 640, 3), np.uint8), np.zeros((360, 640), np.float32), wide)
+
+
+def test_bad_input_is_refused_clearly(kitchen, localizer):
+    src, _ = kitchen
+    q = src[QUERY_IDX[0]]
+    with pytest.raises(ValueError, match="HxWx3 uint8"):
+        localizer.localize(q.color().astype(np.float32), q.depth(), q.intrinsics)
+    with pytest.raises(ValueError, match="depth must be HxW"):
+        localizer.localize(q.color(), q.depth()[:100], q.intrinsics)
+    with pytest.raises(ValueError, match="intrinsics say"):
+        localizer.localize(q.color()[:200], q.depth()[:200], q.intrinsics)
+    with pytest.raises(ValueError, match="alpha"):
+        Localizer.from_map(kitchen[1], alpha=2.0)
+    with pytest.raises(MapMismatchError, match="xfeat"):
+        Localizer.from_map(kitchen[1], features="orb")
+
+
+def test_no_depth_falls_back_and_empty_depth_is_not_a_crash(kitchen, localizer):
+    src, _ = kitchen
+    q = src[QUERY_IDX[5]]
+    r = localizer.localize(q.color(), None, q.intrinsics)           # PnP on 2D-3D matches
+    assert r.ok and r.method == "pnp" and _ok(r, q.pose, 0.10, 5.0), (r.status, r.reason)
+    r0 = localizer.localize(q.color(), np.zeros_like(q.depth()), q.intrinsics)
+    assert r0.status in ("ok", "not_localized")
+
+
+def test_same_answer_from_another_thread(kitchen, localizer):
+    src, _ = kitchen
+    q = src[QUERY_IDX[2]]
+    a = localizer.localize(q.color(), q.depth(), q.intrinsics)
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault("r", localizer.localize(q.color(), q.depth(), q.intrinsics)))
+    th.start()
+    th.join()
+    assert a.ok and out["r"].ok
+    np.testing.assert_allclose(out["r"].pose, a.pose, atol=1e-9)   # seeded: the same frame, the same pose
