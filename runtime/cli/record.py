@@ -1,0 +1,178 @@
+"""reloc-record: record RGB-D frames from a Luxonis OAK camera into a native frame directory.
+
+  reloc-record --out walk/                       640x480 at 15 fps until Ctrl-C
+  reloc-record --out walk/ --max-frames 600 --format jpg
+  reloc-record --out dry/ --replay some_frames/  no camera: replay frames through the same depthai
+                                                 host pipeline (a dry run of the recorder)
+
+Colour is written as PNG (or JPEG), depth as uint16 millimetres registered to colour, intrinsics from
+the device calibration at the output resolution, timestamps from the device (depthai's host-synchronised
+clock). Frames are written as they arrive; Ctrl-C stops cleanly after the frame being written (a second
+Ctrl-C aborts at once; an interrupted frame is never listed in frames.csv).
+Needs the depthai extra: pip install 'rgbd-reloc[depthai]'.
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from ..frames import FrameFormatError, FrameWriter
+from ..oak import OakCamera, OakConfig, OakError, describe_device, import_depthai, replay_frames, require_device
+from .common import progress
+
+
+class StopFlag:
+    """Set by the first Ctrl-C (SIGINT); a second one raises KeyboardInterrupt as usual."""
+
+    def __init__(self):
+        self.set = False
+        self._old = None
+
+    def __call__(self) -> bool:
+        return self.set
+
+    def _handler(self, signum, frame):
+        if self.set:
+            raise KeyboardInterrupt
+        self.set = True
+        print("\nstopping after the current frame (Ctrl-C again to abort)", file=sys.stderr)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
+def open_stream(conf: OakConfig, stop, device_id: str | None = None, timeout: float = 2.0, replay=None,
+                replay_fps: float | None = None):
+    """(context manager, frame iterator factory, description dict) for a device or a replayed directory.
+
+    Without ``replay`` the device is looked for first (``require_device``), so that a missing camera is
+    reported within ``timeout`` seconds, before anything is created on disk or loaded.
+    """
+    dai = import_depthai()
+    if replay is not None:
+        info = {"source": "replay", "replay_of": str(replay), "depthai": dai.__version__,
+                "clock": "the replayed frames' timestamps"}
+
+        class _Replay:
+            def __enter__(self):
+                return self
+
+            def __exit__(self, *exc):
+                return None
+
+            def frames(self, stop=stop):
+                return replay_frames(replay, color_type=conf.color_type or "NV12", fps=replay_fps, stop=stop)
+
+        return _Replay(), info
+    dev = require_device(timeout, device_id)
+    cam = OakCamera(conf, dev)
+    info = {"source": "oak", "device": describe_device(dev), "depthai": dai.__version__,
+            "clock": "depthai host-synchronised capture time (dai.Clock = host CLOCK_MONOTONIC), seconds",
+            "unix_minus_clock_s": time.time() - time.monotonic()}
+    return cam, info
+
+
+def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None, color_ext: str = ".png",
+           device_id: str | None = None, timeout: float = 2.0, replay=None, replay_fps: float | None = None,
+           append: bool = False) -> Path:
+    """Record synchronised colour+depth frames into the native frame directory ``out_dir``; returns it."""
+    out_dir = Path(out_dir)
+    if max_frames is not None and max_frames <= 0:
+        raise OakError(f"--max-frames must be positive, got {max_frames}")
+    conf.check()
+    writer = None
+    t0 = time.monotonic()
+    with StopFlag() as stop:
+        stream, info = open_stream(conf, stop, device_id, timeout, replay, replay_fps)
+        try:
+            with stream:
+                if getattr(stream, "info", None):
+                    info.update(stream.info)
+                frames = stream.frames(stop)
+                try:
+                    for fr in progress(frames, desc=f"record {out_dir.name}", total=max_frames):
+                        if writer is None:
+                            writer = _open_writer(out_dir, fr, info, conf, stream, color_ext, append)
+                        if fr.color.shape[:2] != (writer.intrinsics.height, writer.intrinsics.width):
+                            raise OakError(f"frame {fr.sequence}: resolution changed to {fr.color.shape[1]}x"
+                                           f"{fr.color.shape[0]} during the recording")
+                        writer.add(fr.color, fr.depth_raw, timestamp=fr.timestamp, depth_is_raw=True)
+                        if max_frames is not None and writer.count >= max_frames:
+                            break
+                finally:
+                    frames.close()
+        finally:
+            if writer is not None:
+                writer.close()
+    n = 0 if writer is None else writer.count
+    dt = time.monotonic() - t0
+    print(f"wrote {n} frames to {out_dir} in {dt:.1f} s ({n / dt if dt > 0 else 0:.1f} frames/s)"
+          + (" (stopped by Ctrl-C)" if stop.set else ""), file=sys.stderr)
+    if writer is None:
+        raise OakError("no frame was recorded")
+    return out_dir
+
+
+def _open_writer(out_dir: Path, fr, info: dict, conf: OakConfig, stream, color_ext: str, append: bool) -> FrameWriter:
+    meta = dict(info, intrinsics_source=fr.intrinsics_source, config=asdict(conf))
+    calib = getattr(stream, "calibration_intrinsics", None)
+    if calib is not None:
+        meta["calibration_intrinsics"] = calib.to_dict()
+    return FrameWriter(out_dir, fr.intrinsics, depth_scale=1000, color_ext=color_ext, append=append,
+                       extra_meta={"recording": meta})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="reloc-record", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True, help="output frame directory (created; must not hold frames unless --append)")
+    ap.add_argument("--width", type=int, default=640, help="colour and depth width in pixels, a multiple of 16 (default 640)")
+    ap.add_argument("--height", type=int, default=480, help="colour and depth height in pixels (default 480)")
+    ap.add_argument("--fps", type=float, default=15.0, help="camera frame rate (default 15)")
+    ap.add_argument("--max-frames", type=int, default=None, help="stop after this many frames (default: until Ctrl-C)")
+    ap.add_argument("--format", choices=["png", "jpg"], default="png",
+                    help="colour image format: png (lossless, default) or jpg (smaller)")
+    ap.add_argument("--device", default=None, help="device id or name to use when several are attached (default: the first)")
+    ap.add_argument("--color-type", default=None, choices=["NV12", "BGR888i", "RGB888i", "BGR888p"],
+                    help="colour frame type asked of the camera (default: the device's native, NV12 on OAK-D)")
+    ap.add_argument("--no-undistort", action="store_true",
+                    help="keep the lens distortion (default: depthai undistorts colour; the runtime assumes a pinhole)")
+    ap.add_argument("--preset", default="DEFAULT",
+                    help="StereoDepth preset: DEFAULT, ROBOTICS, HIGH_DETAIL, FAST_DENSITY, ... (default DEFAULT)")
+    ap.add_argument("--timeout", type=float, default=2.0, help="seconds to look for a device before giving up (default 2)")
+    ap.add_argument("--append", action="store_true", help="continue an existing recording in --out")
+    ap.add_argument("--replay", default=None, metavar="DIR",
+                    help="no camera: replay this frame directory through the depthai host pipeline (dry run)")
+    ap.add_argument("--replay-fps", type=float, default=None, help="pace --replay at this rate (default: as fast as possible)")
+    return ap
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
+    conf = OakConfig(width=a.width, height=a.height, fps=a.fps, color_type=a.color_type,
+                     undistort=not a.no_undistort, preset=a.preset.upper())
+    try:
+        record(a.out, conf, max_frames=a.max_frames, color_ext="." + a.format, device_id=a.device,
+               timeout=a.timeout, replay=a.replay, replay_fps=a.replay_fps, append=a.append)
+    except (OakError, FrameFormatError, FileExistsError, OSError) as e:
+        print(f"reloc-record: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("reloc-record: aborted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
