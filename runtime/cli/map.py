@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..frames import FrameFormatError
+from ..frames import FrameFormatError, open_frames
 from ..localizer import BACKENDS, GLOBAL_KINDS, default_features, default_global
 from ..mapfile import MapFormatError, build_map, load_map
 from .common import progress
@@ -39,7 +39,8 @@ def parse_motion(text: str | None):
 def cmd_build(a) -> int:
     features = a.features or default_features()
     gkind = a.global_desc or default_global()
-    out = build_map(a.frames, a.out, features=features, global_desc=gkind, max_features=a.max_features,
+    frames = open_frames(a.frames, tum_camera=a.tum_camera)
+    out = build_map(frames, a.out, features=features, global_desc=gkind, max_features=a.max_features,
                     keyframe_motion=a.keyframe_motion, calibrate=not a.no_calibrate, calib_frames=a.calib_frames,
                     seed=a.seed, threads=a.threads, skip_unposed=a.skip_unposed, progress=progress,
                     log=lambda m: print(m, file=sys.stderr))
@@ -101,6 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keyframe-motion", type=parse_motion, default=None, metavar="METRES,DEGREES",
                    help="keep a frame only when it moved this far or turned this much from the last kept one "
                         "(default: keep every frame)")
+    p.add_argument("--tum-camera", choices=["fr1", "fr2", "fr3"], default=None,
+                   help="TUM layout without intrinsics.json: the published freiburg camera (default: from the name)")
     p.add_argument("--skip-unposed", action="store_true", help="leave out frames without a pose instead of refusing")
     p.add_argument("--no-calibrate", action="store_true", help="skip the auto-alpha calibration")
     p.add_argument("--calib-frames", type=int, default=40, help="keyframes degraded for the calibration (default 40)")

@@ -27,6 +27,7 @@ from ..geometry import tum_line
 from ..localizer import BACKENDS, GLOBAL_KINDS, Localizer, default_features, default_global
 from ..mapfile import MapFormatError, MapMismatchError, build_map, read_header
 from ..metrics import evaluate, format_table
+from ..pose import PoseConfig
 from .common import progress
 
 RUN_FORMAT = "rgbd-reloc-run/1"
@@ -100,20 +101,22 @@ def _read_results(path: Path) -> list[dict]:
 
 def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="0.5", topk: int = 5,
                 threads: int | None = None, viz_dir=None, limit: int | None = None,
-                global_desc: str | None = None, cache_dir=None, log=print) -> dict:
+                global_desc: str | None = None, cache_dir=None, refine: str | None = None,
+                tum_camera: str | None = None, log=print) -> dict:
     """Localize every query frame, writing results as they come; returns the summary (with metrics if GT)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    src = open_frames(queries)
+    src = open_frames(queries, tum_camera=tum_camera)
     mpath = resolve_map(map_path, features, global_desc, Path(cache_dir or default_cache_dir()), threads=threads,
                         log=log)
     a = alpha if alpha == "auto" else float(alpha)
     t_load = time.perf_counter()
-    loc = Localizer.from_map(mpath, features=features, alpha=a, topk=topk, threads=threads)
+    conf = PoseConfig() if refine is None else PoseConfig(refine=refine)
+    loc = Localizer.from_map(mpath, features=features, alpha=a, topk=topk, threads=threads, pose_config=conf)
     load_ms = (time.perf_counter() - t_load) * 1e3
     settings = {"format": RUN_FORMAT, "queries": str(Path(queries).resolve()), "map": str(Path(mpath).resolve()),
                 "features": loc.map.header["features"]["backend"], "global": loc.map.header["global"]["type"],
-                "alpha": a, "topk": int(topk)}
+                "alpha": a, "topk": int(topk), "refine": conf.refine}
     run_json = out / "run.json"
     if run_json.is_file():
         old = json.loads(run_json.read_text())
@@ -211,6 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "else thumbnail)")
     ap.add_argument("--alpha", default="0.5", help="Net-AF weight of RGB in [0, 1], or 'auto' (default 0.5)")
     ap.add_argument("--topk", type=int, default=5, help="keyframes retrieved per query (default 5)")
+    ap.add_argument("--refine", choices=["none", "pnp", "icp", "pnp+icp"], default=None,
+                    help="pose refinement after RANSAC (default: the pose stage's, PoseConfig.refine)")
+    ap.add_argument("--tum-camera", choices=["fr1", "fr2", "fr3"], default=None,
+                    help="TUM queries without intrinsics.json: the published freiburg camera")
     ap.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N query frames")
     ap.add_argument("--viz", type=Path, default=None, help="write match pictures and trajectory.png here")
@@ -258,7 +265,9 @@ def main(argv=None) -> int:
             queries, map_arg = Path(a.queries), a.map
             out = a.out or Path(f"reloc-run-{Path(queries).resolve().name}")
         s = run_queries(queries, map_arg, out, features=a.features, alpha=a.alpha, topk=a.topk, threads=a.threads,
-                        viz_dir=a.viz, limit=a.limit, global_desc=a.global_desc, cache_dir=a.cache_dir, log=log)
+                        viz_dir=a.viz, limit=a.limit, global_desc=a.global_desc, cache_dir=a.cache_dir,
+                        refine=None if a.refine is None else ("" if a.refine == "none" else a.refine),
+                        tum_camera=a.tum_camera, log=log)
     except (FrameFormatError, MapFormatError, MapMismatchError, ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"reloc-run: error: {e}", file=sys.stderr)
         return 2
