@@ -1,0 +1,116 @@
+"""``reloc-export variants``: fp16 and static int8 versions of an exported fp32 model.
+
+- fp16: weights and activations in float16 (onnxruntime's converter), inputs and outputs kept
+  float32 so callers do not change.
+- int8: static quantisation in QDQ format, weights per-channel int8 (symmetric), activations
+  uint8, calibrated (MinMax) on frames of the map (``--calib`` frame folder), preprocessed by the
+  runtime from the model's own metadata. Never dynamic quantisation (bad for CNNs).
+The ``rgbd_reloc.*`` metadata is carried over with ``export.precision`` updated.
+"""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from rgbd_reloc.runtime.onnx_model import PREFIX, parse_metadata
+from rgbd_reloc.runtime.preprocess import prepare
+
+from .onnx_io import finalize
+
+
+def _meta_of(model: onnx.ModelProto, path) -> dict:
+    return parse_metadata({p.key: p.value for p in model.metadata_props}, str(path))
+
+
+def _variant_meta(meta: dict, precision: str, **extra) -> dict:
+    m = {k: v for k, v in meta.items()}
+    m["export"] = dict(meta.get("export", {}), precision=precision, **extra)
+    return m
+
+
+def to_fp16(src, out) -> Path:
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+    model = onnx.load(str(src))
+    meta = _meta_of(model, src)
+    half = convert_float_to_float16(model, keep_io_types=True, disable_shape_infer=False)
+    return finalize(half, Path(out), _variant_meta(meta, "fp16", converted_from=Path(src).name))
+
+
+def calibration_inputs(frames, meta: dict, count: int = 32, seed: int = 0) -> list[np.ndarray]:
+    """``count`` frames of a folder, chosen evenly (seeded offset), as network inputs."""
+    from rgbd_reloc.runtime.frames import open_frames
+    src = open_frames(frames)
+    rng = np.random.default_rng(seed)
+    n = len(src)
+    step = max(1, n // count)
+    start = int(rng.integers(0, step))
+    idx = list(range(start, n, step))[:count]
+    depth = meta["input"].get("channels") == "depth"
+    return [prepare(src[i].depth() if depth else src[i].color(), meta)[0] for i in idx]
+
+
+def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0) -> Path:
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    model = onnx.load(str(src))
+    meta = _meta_of(model, src)
+    inputs = calibration_inputs(calib_frames, meta, count, seed)
+    name = model.graph.input[0].name
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter(inputs)
+
+        def get_next(self):
+            x = next(self.it, None)
+            return None if x is None else {name: x}
+
+    with tempfile.TemporaryDirectory() as td:
+        pre = Path(td) / "pre.onnx"
+        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+        q = Path(td) / "q.onnx"
+        quantize_static(str(pre), str(q), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
+        qm = onnx.load(str(q))
+    return finalize(qm, Path(out), _variant_meta(meta, "int8", converted_from=Path(src).name, quant_format="QDQ",
+                                                 per_channel=True, calibration_frames=count,
+                                                 calibration_source=Path(calib_frames).name))
+
+
+def variant_path(src, precision: str) -> Path:
+    src = Path(src)
+    return src.with_name(f"{src.stem}.{precision}.onnx")
+
+
+def _cmd(args) -> int:
+    from .manifest import update_manifest
+    for prec in args.precision:
+        out = variant_path(args.model, prec)
+        if prec == "fp16":
+            to_fp16(args.model, out)
+            cmd = f"reloc-export variants --model {Path(args.model).name} --precision fp16"
+        else:
+            if not args.calib:
+                raise ValueError("int8 needs --calib FRAMES (frames of the map to calibrate on)")
+            to_int8(args.model, out, args.calib, args.count, args.seed)
+            cmd = (f"reloc-export variants --model {Path(args.model).name} --precision int8 "
+                   f"--calib {Path(args.calib).name} --count {args.count} --seed {args.seed}")
+        update_manifest(out, command=cmd, derived_from=Path(args.model).name)
+        print(f"wrote {out}")
+    return 0
+
+
+def add_command(sub) -> None:
+    p = sub.add_parser("variants", help="fp16 / static int8 (QDQ, per-channel) versions of an fp32 model")
+    p.add_argument("--model", required=True, help="an exported fp32 ONNX model")
+    p.add_argument("--precision", nargs="+", choices=["fp16", "int8"], default=["fp16", "int8"])
+    p.add_argument("--calib", default=None, help="frame folder to calibrate int8 on (the map's frames)")
+    p.add_argument("--count", type=int, default=32, help="calibration frames")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_cmd)
+    _ = PREFIX
