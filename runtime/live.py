@@ -1,0 +1,132 @@
+"""Relocalize an OAK camera live: the recorder's depthai pipeline feeding the Localizer frame by frame.
+
+``run_live(map_path, out_dir=None, record_dir=None, **localizer_kwargs) -> int`` is what
+``reloc-run --live --map MAP`` calls. It looks for a device first (``oak.require_device``: one clear
+message within about 2 s when none is attached, before the map is loaded), then loads the map once and
+prints one line per frame as its pose is estimated. ``out_dir`` receives ``results.jsonl`` (one line
+per frame, the fields of reloc-run's) and ``poses.txt`` (TUM lines of the localized frames), both
+written as they come; ``record_dir`` also receives the frames as a native frame directory.
+``replay=DIR`` runs the same loop on a recorded frame directory through depthai's host-only pipeline
+(no device), which is how it is tested here.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .geometry import tum_line
+from .oak import OakCamera, OakConfig, OakError
+
+LIVE_FORMAT = "rgbd-reloc-live/1"
+
+
+def format_result(fr, rec: dict) -> str:
+    """The line printed for one frame."""
+    head = f"{fr.sequence:6d} t={fr.timestamp:.3f}"
+    ms = rec.get("timings_ms", {}).get("total")
+    tail = f"  {ms:.0f} ms" if ms is not None else ""
+    if rec.get("ok"):
+        T = np.asarray(rec["pose"])
+        x, y, z = T[:3, 3]
+        parts = tum_line(0.0, T).split()[4:]
+        return (f"{head}  ok  xyz=({x:+.3f}, {y:+.3f}, {z:+.3f}) m  q=({', '.join(parts)})  "
+                f"conf={rec.get('confidence', 0):.2f} inliers={rec.get('inliers', 0)}{tail}")
+    return f"{head}  {rec.get('status', 'not_localized')}: {rec.get('reason', '')}{tail}"
+
+
+def _open_map(map_path, localizer_kwargs: dict, log):
+    """A Localizer for a map folder, or for a frame directory with poses (built once and cached, as reloc-run)."""
+    from .localizer import Localizer
+    p = Path(map_path)
+    if not (p / "header.json").is_file() and p.is_dir():
+        from .cli.run import default_cache_dir, resolve_map
+        p = resolve_map(p, localizer_kwargs.get("features"), None, default_cache_dir(),
+                        threads=localizer_kwargs.get("threads"), log=log)
+    return Localizer.from_map(p, **localizer_kwargs)
+
+
+def run_live(map_path, out_dir=None, record_dir=None, *, conf: OakConfig | None = None,
+             device_id: str | None = None, timeout: float = 2.0, replay=None, replay_fps: float | None = None,
+             max_frames: int | None = None, color_ext: str = ".png", stop: Callable[[], bool] | None = None,
+             out=None, **localizer_kwargs) -> int:
+    """Localize camera frames as they arrive; returns the exit code (0, or 2 with one message on stderr).
+
+    ``localizer_kwargs`` go to ``Localizer.from_map`` (features, alpha, topk, threads). ``conf`` is the
+    camera configuration (default 640x480 at 15 fps), ``replay`` a frame directory to use instead of a
+    camera, ``max_frames`` a frame budget (default: until Ctrl-C).
+    """
+    from .cli.record import StopFlag, open_stream
+    from .frames import FrameWriter
+    out = out or sys.stdout
+    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    conf = conf or OakConfig()
+    localizer_kwargs = {k: v for k, v in localizer_kwargs.items() if v is not None}
+    n = n_ok = 0
+    t_start = time.monotonic()
+    with StopFlag() as flag:
+        stopped = (lambda: flag() or stop()) if stop is not None else flag
+        try:
+            conf.check()
+            stream, info = open_stream(conf, stopped, device_id, timeout, replay, replay_fps)  # device first
+            loc = _open_map(map_path, localizer_kwargs, log)
+            res_f = poses_f = writer = None
+            if out_dir is not None:
+                od = Path(out_dir)
+                od.mkdir(parents=True, exist_ok=True)
+                settings = {"format": LIVE_FORMAT, "map": str(Path(map_path).resolve()), "camera": info,
+                            "config": asdict(conf), "localizer": {k: v for k, v in localizer_kwargs.items()}}
+                (od / "run.json").write_text(json.dumps(settings, indent=1, default=str) + "\n")
+                res_f = open(od / "results.jsonl", "a")
+                poses_f = open(od / "poses.txt", "a")
+            try:
+                with stream:
+                    frames = stream.frames(stopped)
+                    try:
+                        for fr in frames:
+                            if record_dir is not None and writer is None:
+                                writer = FrameWriter(record_dir, fr.intrinsics, depth_scale=1000, color_ext=color_ext,
+                                                     extra_meta={"recording": dict(info, intrinsics_source=fr.intrinsics_source)})
+                            if writer is not None:
+                                writer.add(fr.color, fr.depth_raw, timestamp=fr.timestamp, depth_is_raw=True)
+                            rec = {"name": f"{fr.sequence:06d}", "index": n, "timestamp": fr.timestamp}
+                            try:
+                                rec.update(loc.localize(fr.color, fr.depth, fr.intrinsics).to_dict())
+                            except ValueError as e:  # a frame the localizer refuses: recorded, and we go on
+                                rec.update({"ok": False, "status": "error", "reason": str(e), "pose": None,
+                                            "retrieved": []})
+                            print(format_result(fr, rec), file=out, flush=True)
+                            if res_f is not None:
+                                res_f.write(json.dumps(rec) + "\n")
+                                res_f.flush()
+                                if rec.get("ok"):
+                                    poses_f.write(tum_line(fr.timestamp, np.asarray(rec["pose"])) + "\n")
+                                    poses_f.flush()
+                            n += 1
+                            n_ok += bool(rec.get("ok"))
+                            if max_frames is not None and n >= max_frames:
+                                break
+                    finally:
+                        frames.close()
+            finally:
+                for f in (res_f, poses_f, writer):
+                    if f is not None:
+                        f.close()
+        except OakError as e:
+            print(f"reloc-run --live: error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("reloc-run --live: aborted", file=sys.stderr)
+            return 130
+    dt = time.monotonic() - t_start
+    log(f"{n_ok} of {n} frames localized in {dt:.1f} s" + (" (stopped by Ctrl-C)" if flag.set else "")
+        + (f"; results in {out_dir}" if out_dir is not None else ""))
+    return 0
+
+
+__all__ = ["run_live", "format_result", "OakCamera"]
