@@ -24,13 +24,16 @@ import numpy as np
 from .camera import Intrinsics
 from .mapfile import MapMismatchError, RelocMap, check_compatible, load_map
 from .pose import KeyframeView, PoseConfig, estimate_pose
-from .retrieval import auto_alpha, query_stats
+from .retrieval import auto_alpha, query_stats, topk_diverse
 from .search_index import FusedIndex
 
 OPENCV_BACKENDS = ("sift", "asift", "orb")
 ONNX_BACKENDS = ("xfeat", "superpoint")
 BACKENDS = ONNX_BACKENDS + OPENCV_BACKENDS
 GLOBAL_KINDS = ("thumbnail", "netvlad")
+# Retrieved keyframes within 10 cm and 10 degrees of a better-ranked one are passed over: on
+# kitchen-hard with thumbnail descriptors this lifts recall@5 from 76 % to 92 % (docs/runtime.md).
+DIVERSITY = (0.10, 10.0)
 
 
 # --------------------------------------------------------------------------- model factories
@@ -161,7 +164,8 @@ class Localizer:
     """Relocalizes RGB-D frames in one map. Build with ``from_map``; call ``localize`` per frame."""
 
     def __init__(self, rmap: RelocMap, extractor, global_rgb, global_depth, alpha=0.5, topk: int = 5,
-                 pose_config: PoseConfig | None = None, search: str = "auto"):
+                 pose_config: PoseConfig | None = None, search: str = "auto",
+                 diversity: tuple[float, float] | None = DIVERSITY):
         if not (alpha == "auto" or (isinstance(alpha, (int, float)) and 0.0 <= float(alpha) <= 1.0)):
             raise ValueError(f"alpha must be 'auto' or a number in [0, 1], got {alpha!r}")
         if int(topk) < 1:
@@ -180,6 +184,8 @@ class Localizer:
         self.intrinsics = rmap.intrinsics
         small = rmap.small_intrinsics
         # Everything a query needs from the map is made once, here.
+        self.diversity = diversity
+        self._poses = np.asarray(rmap.T_wc, dtype=np.float64)
         self.index = FusedIndex(np.asarray(rmap.global_rgb), np.asarray(rmap.global_depth), backend=search)
         self.views = []
         for k in range(len(rmap)):
@@ -191,10 +197,12 @@ class Localizer:
     @classmethod
     def from_map(cls, map_path, features: str | None = None, alpha=0.5, topk: int = 5, threads: int | None = None,
                  pose_config: PoseConfig | None = None, max_features: int | None = None,
-                 search: str = "auto") -> "Localizer":
+                 search: str = "auto", diversity: tuple[float, float] | None = DIVERSITY) -> "Localizer":
         """Load a map and the models it was built with; refuse it if the installed models differ.
 
         ``features`` must name the backend the map was built with (None: take the map's).
+        ``diversity`` = (metres, degrees): retrieved keyframes closer than this to a better-ranked
+        one are passed over (``retrieval.topk_diverse``); None keeps the plain top-k.
         """
         rmap = load_map(map_path)
         h = rmap.header
@@ -207,7 +215,8 @@ class Localizer:
         g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=threads)
         check_compatible(h, map_path, {"name": extractor.name, "sha256": getattr(extractor, "sha256", None)},
                          {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256})
-        return cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search)
+        return cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search,
+                   diversity=diversity)
 
     # ----------------------------------------------------------------- per frame
 
@@ -258,7 +267,14 @@ class Localizer:
         t = time.perf_counter()
         stats = query_stats(color_bgr, depth_m)
         a = self.query_alpha(stats)
-        dist, idx = self.index.search(f_rgb, f_dep, a, self.topk)
+        if self.diversity is None:
+            dist, idx = self.index.search(f_rgb, f_dep, a, self.topk)
+        else:
+            pool = min(len(self.index), max(64, 16 * self.topk))
+            dist, idx = self.index.search(f_rgb, f_dep, a, pool)
+            keep = topk_diverse(idx, self.topk, self._poses, *self.diversity)
+            where = {int(j): i for i, j in enumerate(idx)}
+            dist, idx = dist[[where[int(j)] for j in keep]], keep
         tm["retrieval"] = (time.perf_counter() - t) * 1e3
         return idx, dist, a, stats, tm
 

@@ -68,6 +68,35 @@ def topk(distances: np.ndarray, k: int) -> np.ndarray:
     return idx[..., :k]
 
 
+def topk_diverse(order: np.ndarray, k: int, poses: np.ndarray, min_m: float = 0.10,
+                 min_deg: float = 10.0) -> np.ndarray:
+    """The first k of ``order`` (keyframe indices, nearest first) that are not near-duplicates.
+
+    A keyframe within ``min_m`` metres and ``min_deg`` degrees of one already taken is passed
+    over: a dense map's neighbours would otherwise fill the top k with one place, and a wrong
+    first place would take every slot. When fewer than k survive, the passed-over ones fill the
+    rest in order.
+    """
+    order = np.asarray(order, dtype=np.int64)
+    P = np.asarray(poses, dtype=np.float64)
+    k = int(min(k, len(order)))
+    cos_min = math.cos(math.radians(min_deg))
+    picked, skipped = [], []
+    for j in order:
+        if len(picked) == k:
+            break
+        if picked:
+            Pp = P[picked]
+            dt = np.linalg.norm(Pp[:, :3, 3] - P[j, :3, 3], axis=1)
+            c = (np.einsum("nij,ij->n", Pp[:, :3, :3], P[j, :3, :3]) - 1.0) / 2.0  # cos of relative angle
+            if np.any((dt <= min_m) & (c >= cos_min)):
+                skipped.append(int(j))
+                continue
+        picked.append(int(j))
+    picked += skipped[: k - len(picked)]
+    return np.array(picked, dtype=np.int64)
+
+
 # --------------------------------------------------------------------------- query statistics
 
 
