@@ -398,3 +398,48 @@ def test_oak_modules_never_import_torch():
             "assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
+
+
+def test_ctrl_c_stops_the_recorder_cleanly(kitchen, tmp_path):
+    import signal
+    out = tmp_path / "rec"
+    p = subprocess.Popen([str(BIN / "reloc-record"), "--out", str(out), "--replay", str(kitchen.root),
+                          "--replay-fps", "10", "--format", "jpg"], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:                     # wait until some frames are on disk
+            csv = out / "frames.csv"
+            if csv.is_file() and len(csv.read_text().splitlines()) > 4:
+                break
+            time.sleep(0.1)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    assert "stopped by Ctrl-C" in err
+    rec = open_frames(out)
+    assert 4 <= len(rec) < len(kitchen)
+    for fr in rec:                                             # every listed frame is whole
+        assert fr.color().shape == (480, 640, 3) and fr.depth_raw().shape == (480, 640)
+    assert not list(out.rglob(".*tmp*"))
+
+
+def test_the_device_pipeline_uses_only_names_this_depthai_has():
+    """No device here, and depthai refuses device nodes in a host-only pipeline, so the device path of
+    build_rgbd_pipeline cannot run; this checks that every v3 name it calls exists in the installed depthai."""
+    for cls, names in [(dai.node.Camera, ["build", "requestOutput"]),
+                       (dai.node.StereoDepth, ["setDepthAlign", "inputAlignTo", "depth", "left", "right",
+                                               "setDefaultProfilePreset", "setLeftRightCheck"]),
+                       (dai.node.ImageAlign, ["input", "inputAlignTo", "outputAligned"]),
+                       (dai.node.Sync, ["inputs", "out", "setSyncThreshold", "setRunOnHost"]),
+                       (dai.Device, ["getAllAvailableDevices", "readCalibration", "getPlatform", "getDeviceId",
+                                     "getProductName", "getPlatformAsString", "close"]),
+                       (dai.Pipeline, ["create", "start", "stop"])]:
+        missing = [n for n in names if not hasattr(cls, n)]
+        assert not missing, (cls, missing)
+    assert {"CROP", "STRETCH", "LETTERBOX"} <= set(dai.ImgResizeMode.__members__)
+    assert "DEFAULT" in dai.node.StereoDepth.PresetMode.__members__
+    with pytest.raises(RuntimeError, match="host only"):
+        oak.build_rgbd_pipeline(dai.Pipeline(createImplicitDevice=False), oak.OakConfig())
