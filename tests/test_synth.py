@@ -21,7 +21,7 @@ from rgbd_reloc.runtime.frames import open_frames
 @pytest.fixture(scope="module")
 def scene():
     """Room of seed 0 at 160x120, exact depth, no colour noise."""
-    return build_scene(0, "test", map_frames=24, query_frames=8)
+    return build_scene(0, "test", map_frames=48, query_frames=12)
 
 
 @pytest.fixture(scope="module")
@@ -42,13 +42,16 @@ def _reprojection_residuals(sc, name_i, i, name_j, j):
     return np.abs(zj[ok] - Q[ok, 2]), ok.mean()
 
 
-@pytest.mark.parametrize("pair", [("map", 3, "map", 4), ("map", 10, "map", 12), ("query", 2, "map", None)])
+@pytest.mark.parametrize("pair", [("map", 3, "map", 4), ("map", 20, "map", 22), ("query", 2, "map", None),
+                                  ("query", 9, "map", None)])
 def test_depth_agrees_with_poses(scene, pair):
     """Back-project frame i, move it by the ground-truth poses into frame j: frame j's depth."""
     ni, i, nj, j = pair
-    if j is None:   # the map frame nearest to the query frame
+    if j is None:   # the map frame nearest to the query frame (1 m ~ 30 degrees)
         Tq = scene.poses(ni)[i]
-        j = int(np.argmin(np.linalg.norm(scene.poses("map")[:, :3, 3] - Tq[:3, 3], axis=1)))
+        Tm = scene.poses("map")
+        j = int(np.argmin(np.linalg.norm(Tm[:, :3, 3] - Tq[:3, 3], axis=1)
+                          + np.array([g.rotation_error_deg(T, Tq) for T in Tm]) / 30))
     res, share = _reprojection_residuals(scene, ni, i, nj, j)
     assert share > 0.4, share                      # the frames overlap
     assert np.median(res) < 0.005, np.median(res)
@@ -151,13 +154,16 @@ def test_bad_configuration_is_refused():
 # --------------------------------------------------------------------------- the sensor model
 
 
-def _clean(scene640):
-    color, depth, T = scene640.frame("map", 8)
-    return scene640.renderer.render(T)
+@pytest.fixture(scope="module")
+def clean(scene640):
+    """The exact render (and pose) of the map frame, of every third, with the most varied depth."""
+    outs = [scene640.renderer.render(T) for T in scene640.poses("map")[::3]]
+    k = int(np.argmax([np.std(o.depth) for o in outs]))
+    return outs[k], scene640.poses("map")[3 * k]
 
 
-def test_axial_noise_grows_with_z_squared(scene640):
-    out = _clean(scene640)
+def test_axial_noise_grows_with_z_squared(clean):
+    out = clean[0]
     conf = DepthNoise(edge_drop=0, grazing_cos=0, dropout=0, inv_depth_step=0, min_range=0.1, max_range=20)
     noisy = apply_depth_noise(out.depth, out.cos_incidence, np.random.default_rng(0), conf)
     z = out.depth
@@ -178,8 +184,8 @@ def test_axial_noise_grows_with_z_squared(scene640):
     assert far / near > 3                     # 3 m is much noisier than 1 m
 
 
-def test_holes_ranges_and_quantisation(scene640):
-    out = _clean(scene640)
+def test_holes_ranges_and_quantisation(clean):
+    out = clean[0]
     z = out.depth
     lo, hi = (float(x) for x in np.quantile(z[z > 0], [0.15, 0.85]))
     conf = DepthNoise(min_range=lo, max_range=hi, edge_drop=0.8, dropout=0.01)
@@ -204,9 +210,8 @@ def test_holes_ranges_and_quantisation(scene640):
     assert np.diff(levels).min() == pytest.approx(zm ** 2 * conf.inv_depth_step, rel=0.15)   # ~1.1 cm at 2 m
 
 
-def test_motion_blur_follows_image_motion(scene640):
-    out = _clean(scene640)
-    T = scene640.poses("map")[8]
+def test_motion_blur_follows_image_motion(scene640, clean):
+    out, T = clean
     turn = np.eye(4)
     turn[:3, :3] = g.rotvec_to_R([0.0, 0.02, 0.0])      # pan right by 0.02 rad about the camera y axis
     m = image_motion(out.depth, T, T @ turn, scene640.renderer.K)

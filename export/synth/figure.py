@@ -25,11 +25,12 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return out
 
 
-def make_figure(out_png, seeds=(0, 1, 2), frame: int = 5, width: int = 320, height: int = 240,
+def make_figure(out_png, seeds=(0, 1, 2), frame: int | None = None, width: int = 320, height: int = 240,
                 illumination_seed: int = 0) -> Path:
     """Write a grid: one row per scene seed; columns colour, depth, seed-recipe and dark versions.
 
-    The rows show frame ``frame`` of each scene's map walk (noisy depth as a sensor gives it).
+    The rows show frame ``frame`` of each scene's map walk (by default the one of every fifth
+    frame whose depth varies most), with noisy depth as a sensor gives it.
     The seed-recipe column shows the first modified draw of ``np.random.default_rng(illumination_seed)``
     (the recipe leaves 40 % of images unmodified; those draws are skipped here), the dark column
     the dark preset with the same generator.
@@ -39,15 +40,19 @@ def make_figure(out_png, seeds=(0, 1, 2), frame: int = 5, width: int = 320, heig
     for seed in seeds:
         sc = build_scene(seed, "default", width=width, height=height, fx=525.0 * width / 640,
                          fy=525.0 * width / 640, map_frames=60)
-        color, depth, _ = sc.frame("map", frame)
+        poses = sc.poses("map")
+        k = frame
+        if k is None:   # the view with the most 3D structure among every fifth frame
+            k = max(range(0, len(poses), 5), key=lambda i: float(np.std(sc.renderer.render(poses[i]).depth)))
+        color, depth, _ = sc.frame("map", k, poses)
         note = "none"
         for _ in range(100):
             mod, note = seed_modify(color, rng)
             if note != "none":
                 break
         dark, dnote = dark_modify(color, rng)
-        b_g = note.replace("tint=", "")
-        rows.append(np.hstack([_label(color, f"scene seed {seed}: colour"),
+        b_g = note.replace("tint=none", "no tint").replace("tint=", "")
+        rows.append(np.hstack([_label(color, f"scene seed {seed}, frame {k}"),
                                _label(depth_colormap(depth), "depth 0-5 m (noisy)"),
                                _label(mod, f"seed recipe {b_g}"),
                                _label(dark, f"dark {dnote[5:]}")]))

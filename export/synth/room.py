@@ -132,17 +132,23 @@ def make_room(seed: int = 0, clutter: float = 1.0) -> Scene:
                        label=f"picture:{name}")
         placed += 1
     # -------------------------------------------------------------- furniture along the walls
-    kinds = ["shelf", "cabinet", "desk", "sofa", "boxes", "shelf", "cabinet", "table"]
+    kinds = ["shelf", "cabinet", "desk", "sofa", "boxes", "shelf", "cabinet", "table", "wall-shelf", "wall-shelf"]
     depth_max = 0.0
-    for attempt in range(int(14 * clutter) + 4):
+    for attempt in range(int(30 * clutter) + 4):
         wl = walls[int(rng.integers(4))]
         kind = str(rng.choice(kinds))
         width = {"shelf": rng.uniform(0.8, 1.6), "cabinet": rng.uniform(0.6, 1.4), "desk": rng.uniform(1.0, 1.6),
-                 "sofa": rng.uniform(1.4, 2.2), "boxes": rng.uniform(0.4, 0.9), "table": rng.uniform(0.8, 1.3)}[kind]
+                 "sofa": rng.uniform(1.4, 2.2), "boxes": rng.uniform(0.4, 0.9), "table": rng.uniform(0.8, 1.3),
+                 "wall-shelf": rng.uniform(0.6, 1.2)}[kind]
         s0 = rng.uniform(0.05, max(0.06, wl.length - width - 0.05))
-        if not wl.free(s0, s0 + width, tall=kind in ("shelf", "desk")):
-            continue
-        wl.taken.append((s0, s0 + width))
+        if kind == "wall-shelf":   # hangs at 1.3-1.7 m: needs the wall free of pictures, not of floor items
+            if not (s0 >= 0.05 and s0 + width <= wl.length - 0.05 and all(s0 + width <= a or s0 >= b for a, b in wl.high)):
+                continue
+            wl.high.append((s0 - 0.05, s0 + width + 0.05))
+        else:
+            if not wl.free(s0, s0 + width, tall=kind in ("shelf", "desk")):
+                continue
+            wl.taken.append((s0, s0 + width))
         dep = _furniture(sc, rng, kind, wl, s0, width, H)
         depth_max = max(depth_max, dep)
     # -------------------------------------------------------------- a low table in the middle
@@ -258,6 +264,20 @@ def _furniture(sc: Scene, rng, kind: str, wl: _Wall, s0: float, width: float, H:
             sc.box(wl.point(s0 + 0.3 + rng.uniform(0, width - 0.6), 0.3, seat_h + 0.18), (0.12, 0.4, 0.35),
                    yaw + rng.uniform(-0.2, 0.2), cush, label="cushion")
         return depth
+    if kind == "wall-shelf":   # a board on the wall with books and boxes on it
+        depth, z = rng.uniform(0.2, 0.3), rng.uniform(1.3, 1.7)
+        wood = sc.add_texture(material(rng, "wood"))
+        sc.box(wl.point(mid, depth / 2, z - 0.015), (depth, width, 0.03), yaw, wood, label="wall-shelf", bottom=True)
+        s = s0 + rng.uniform(0.0, 0.1)
+        while s < s0 + width - 0.1:
+            bw = min(rng.uniform(0.1, 0.4), s0 + width - s)
+            bh, bd = rng.uniform(0.15, 0.3), depth * rng.uniform(0.6, 0.95)
+            spines = sc.add_texture(_spines(rng, max(2, int(bw / 0.018))))
+            book_tex = sc.add_texture(material(rng, "plaster"))
+            sc.box(wl.point(s + bw / 2, bd / 2 + 0.01, z + bh / 2), (bd, bw, bh), yaw, book_tex,
+                   label="books", front_texture=spines)
+            s += bw + rng.uniform(0.02, 0.2)
+        return 0.0     # above head-free height: the walk may pass below it
     # a stack of boxes
     z = 0.0
     depth = 0.0

@@ -24,7 +24,7 @@ import numpy as np
 from rgbd_reloc.runtime.camera import Intrinsics
 from rgbd_reloc.runtime.frames import FrameWriter, open_frames
 
-from .noise import DepthNoise, add_color_noise, apply_depth_noise, image_motion, motion_blur
+from .noise import DepthNoise, NoiseBank, add_color_noise, apply_depth_noise, image_motion, motion_blur
 from .raster import Renderer
 from .room import make_room
 from .trajectory import LoopPath, map_path, query_path
@@ -99,6 +99,7 @@ class SynthScene:
     conf: SceneConfig
     renderer: Renderer
     paths: dict            # name ("map", "query", "query2", ...) -> LoopPath
+    _bank: NoiseBank | None = None
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -120,9 +121,11 @@ class SynthScene:
             T_next = poses[i + 1] if i + 1 < len(poses) else T @ np.linalg.inv(poses[i - 1]) @ T
             motion = image_motion(out.depth, T, T_next, self.renderer.K) * self.conf.motion_blur
             color = motion_blur(color, motion)
-        color = add_color_noise(color, rng, self.conf.color_noise)
+        if self._bank is None:
+            self._bank = NoiseBank([self.seed, 9], color.shape)
+        color = add_color_noise(color, rng, self.conf.color_noise, self._bank)
         depth = out.depth if self.conf.depth_noise is None else \
-            apply_depth_noise(out.depth, out.cos_incidence, rng, self.conf.depth_noise)
+            apply_depth_noise(out.depth, out.cos_incidence, rng, self.conf.depth_noise, self._bank)
         return color, depth, T
 
     def frames(self, name: str = "map") -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:

@@ -117,8 +117,9 @@ def wood(rng: np.random.Generator, size: int = 256) -> np.ndarray:
 def plaster(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     """Painted plaster: a light random colour with blotches and speckle."""
     c = _random_colour(rng, sat=(0.05, 0.35), val=(0.6, 0.95))
-    g = 0.6 * fractal_noise(rng, size, 5, 4) + 0.4 * rng.random((size, size), dtype=np.float32)
-    return _colourise(g, c * 0.72, np.minimum(c * 1.12, 255))
+    g = 0.45 * fractal_noise(rng, size, 5, 4) + 0.35 * fractal_noise(rng, size, 3, 32) \
+        + 0.2 * rng.random((size, size), dtype=np.float32)
+    return _colourise(g, c * 0.62, np.minimum(c * 1.18, 255))
 
 
 def tiles(rng: np.random.Generator, size: int = 256) -> np.ndarray:

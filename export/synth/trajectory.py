@@ -63,9 +63,11 @@ def map_path(scene: Scene, rng: np.random.Generator) -> LoopPath:
     """The mapping walk: a wide loop through the free middle of the room, looking outwards."""
     (x0, y0), (x1, y1) = scene.free
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    rx, ry = max(0.25, 0.7 * (x1 - x0) / 2), max(0.25, 0.7 * (y1 - y0) / 2)
+    rx, ry = max(0.25, 0.6 * (x1 - x0) / 2), max(0.25, 0.6 * (y1 - y0) / 2)
+    # looking out and across the room (not square at the nearest wall): 20-50 degrees off radial
+    yaw_offset = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.35, 0.9))
     return LoopPath((cx, cy), (rx, ry), height=float(rng.uniform(1.3, 1.6)),
-                    yaw_offset=float(rng.uniform(-0.3, 0.3)), pitch=float(rng.uniform(-0.3, -0.12)),
+                    yaw_offset=yaw_offset, pitch=float(rng.uniform(-0.3, -0.12)),
                     direction=1, phase=float(rng.uniform(0, 2 * np.pi)),
                     wobble_phases=tuple(float(v) for v in rng.uniform(0, 2 * np.pi, 6)))
 
