@@ -6,7 +6,8 @@ import pytest
 
 from rgbd_reloc.runtime.frames import open_frames
 from rgbd_reloc.runtime.retrieval import (auto_alpha, calibrate_alpha, close_matrix, degraded_copies,
-                                          descriptor_distances, fused_distances, query_stats, topk)
+                                          descriptor_distances, fused_distances, query_stats, topk,
+                                          topk_diverse)
 from rgbd_reloc.runtime.thumbnail import ThumbnailDepth, ThumbnailRGB
 
 
@@ -113,3 +114,15 @@ def test_query_stats_and_degraded_copies_on_a_real_frame(kitchen_dir):
     contrasts = [query_stats(img, None)["contrast"] for img, _ in copies]
     assert len(copies) >= 6 and min(contrasts) < 0.5 < s["contrast"] / 4 < max(contrasts)
     assert all(img.shape == color.shape and img.dtype == np.uint8 for img, _ in copies)
+
+
+def test_diverse_topk_passes_over_near_duplicates():
+    T = np.tile(np.eye(4), (6, 1, 1))
+    T[:, 0, 3] = [0.0, 0.02, 0.04, 1.0, 1.03, 2.0]   # two clusters of near-duplicates and a loner
+    order = np.array([0, 1, 2, 3, 4, 5])
+    assert topk_diverse(order, 3, T).tolist() == [0, 3, 5]
+    # Too few distinct places: the passed-over ones fill up, in order.
+    assert topk_diverse(order[:3], 3, T).tolist() == [0, 1, 2]
+    # Turned by more than the angle: not a duplicate even at the same position.
+    T[1, :3, :3] = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+    assert topk_diverse(order, 3, T).tolist() == [0, 1, 3]
