@@ -31,6 +31,10 @@ class IcpConfig:
     iterations: tuple = (10, 10, 8)
     max_points: int = 2500               # source points per level (seeded subsample beyond this)
     keep_after_coarse: int = 3           # hypotheses kept after the coarse level
+    search_step: float = 0.15            # metres: translation grid around candidate poses (0: off)
+    search_candidates: int = 2           # ... around the first this many candidates
+    search_keep: int = 4                 # ... best grid hypotheses (by a quick score) that go to ICP
+    search_points: int = 600
     max_range: float = 6.0               # query depth beyond this is ignored (metres)
     huber: float = 0.02                  # metres
     inlier_distance: float = 0.03        # fitness: a point within this of a keyframe surface
@@ -41,6 +45,9 @@ class IcpConfig:
     max_violation: float = 0.06          # share of visible query points in a keyframe's free space
     min_constraint: float = 0.02         # smallest eigenvalue of the normalised translation Hessian
     min_feature_inliers_as_seed: int = 6 # a rejected feature pose with this many inliers is also tried
+    refine_levels: int = 2               # refine_pose runs the last this many levels
+    max_refine_shift: float = 0.15       # metres: a refinement that moves the pose further is refused
+    max_refine_turn: float = 6.0         # degrees
 
 
 @dataclass
@@ -285,6 +292,45 @@ def _same_pose(A: np.ndarray, B: np.ndarray, t: float = 0.03, deg: float = 2.0) 
     return float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < t and rotation_error_deg(A, B) < deg
 
 
+def _quick_score(src: np.ndarray, targets, T: np.ndarray, thr: float) -> float:
+    """Share of points near a keyframe surface minus share in keyframe free space (no ICP)."""
+    Pw = transform(T, src)
+    on = np.zeros(len(Pw), bool)
+    bad = np.zeros(len(Pw), bool)
+    for idx, _, _, _, _ in _associate(Pw, targets, thr):
+        on[idx] = True
+    for tg in targets:
+        pc = transform(tg.T_cw, Pw)
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.rint(tg.intr.fx * pc[:, 0] / z + tg.intr.cx)
+            v = np.rint(tg.intr.fy * pc[:, 1] / z + tg.intr.cy)
+        ok = (z > 1e-3) & (u >= 0) & (v >= 0) & (u < tg.intr.width) & (v < tg.intr.height)
+        ii = np.flatnonzero(ok)
+        zt = tg.depth[v[ii].astype(np.int64), u[ii].astype(np.int64)]
+        bad[ii[(zt > 0) & (z[ii] < zt - (0.05 + 0.03 * zt))]] = True
+    return float(on.mean() - (bad & ~on).mean())
+
+
+def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.Generator) -> list:
+    """Translated copies of the first candidates' poses (a 3x3x3 grid of ``search_step`` in each
+    candidate's camera frame), the ``search_keep`` best by ``_quick_score``."""
+    if conf.search_step <= 0 or conf.search_keep <= 0:
+        return []
+    pts = _subsample(src, conf.search_points, rng)
+    s = conf.search_step
+    offs = [np.array(o) for o in np.stack(np.meshgrid([-s, 0, s], [-s, 0, s], [-s, 0, s]), -1).reshape(-1, 3)
+            if np.any(o)]
+    scored = []
+    for tg in targets[: conf.search_candidates]:
+        for o in offs:
+            T = tg.T_wc.copy()
+            T[:3, 3] += tg.T_wc[:3, :3] @ o
+            scored.append((_quick_score(pts, targets, T, 2 * conf.thresholds[1]), T))
+    scored.sort(key=lambda x: -x[0])
+    return [T for _, T in scored[: conf.search_keep]]
+
+
 def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, conf: IcpConfig | None = None,
                    extra_hypotheses=None) -> IcpResult:
     """Depth-only pose of the query against the candidates' depth (module doc); gated."""
@@ -300,6 +346,7 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     if len(levels[-1]) < 50:
         return IcpResult(False, None, reason=f"too little valid query depth ({len(levels[-1])} points)")
     hyps = [t.T_wc.copy() for t in targets] + [np.asarray(h, np.float64) for h in (extra_hypotheses or [])]
+    hyps += _grid_hypotheses(levels[0], targets, conf, rng)
     # coarse level for every hypothesis, keep the best few
     scored = []
     for h in hyps:
@@ -336,14 +383,16 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
 
 def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
                 conf: IcpConfig | None = None, all_levels: bool = False) -> np.ndarray | None:
-    """Point-to-plane ICP from a pose that is already close (e.g. from features): the finest level of
-    ``conf`` only, or every level coarse-to-fine with ``all_levels``. None without usable depth."""
+    """Point-to-plane ICP from a pose that is already close (e.g. from features): the last
+    ``conf.refine_levels`` levels of ``conf``, or every level coarse-to-fine with ``all_levels``.
+    None without usable depth."""
     conf = conf or IcpConfig()
     targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
     if not targets or query_depth is None:
         return None
     rng = np.random.default_rng(conf.seed)
-    lv = range(len(conf.strides)) if all_levels else [len(conf.strides) - 1]
+    n = len(conf.strides)
+    lv = range(n) if all_levels else range(max(n - conf.refine_levels, 0), n)
     T = np.asarray(T_init, np.float64)
     for i in lv:
         src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range), conf.max_points, rng)
@@ -351,3 +400,17 @@ def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_i
             return None
         T = align(src, targets, T, conf.thresholds[i], conf.iterations[i], conf.huber)
     return T
+
+
+def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T: np.ndarray,
+                   conf: IcpConfig | None = None) -> dict | None:
+    """How well the query depth fits the candidates' depth at pose T (``evaluate`` at the finest level)."""
+    conf = conf or IcpConfig()
+    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
+    if not targets or query_depth is None:
+        return None
+    rng = np.random.default_rng(conf.seed)
+    src = _subsample(query_points(query_depth, intrinsics, conf.strides[-1], conf.max_range), conf.max_points, rng)
+    if len(src) < 50:
+        return None
+    return evaluate(src, targets, T, conf.inlier_distance)

@@ -34,7 +34,7 @@ import numpy as np
 from .camera import Intrinsics
 from .features import Features
 from .geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
-from .icp import IcpConfig, localize_depth, refine_pose
+from .icp import IcpConfig, depth_evidence, localize_depth, refine_pose
 from .matching import match_mutual
 
 
@@ -78,6 +78,9 @@ class PoseConfig:
     pnp_max_rmse_px: float = 4.0
     max_keyframe_distance: float = 1.5   # metres from the nearest supporting keyframe
     max_keyframe_angle: float = 60.0     # degrees from the nearest supporting keyframe
+    depth_check: bool = True             # also test the query depth against the keyframes' depth
+    min_depth_fitness: float = 0.0       # share of query depth points on a keyframe surface
+    max_depth_violation: float = 1.0     # share of query depth points in a keyframe's free space
     icp: IcpConfig = field(default_factory=IcpConfig)
 
 
@@ -292,13 +295,21 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
                             method=method, **base)
     if "pnp" in conf.refine and inl.sum() >= 6:
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
+    refined = {}
     if "icp" in conf.refine and _icp_possible(query_depth, cands):
         r = refine_pose(query_depth, intr, cands, T, conf.icp)
         if r is not None:
-            T = r
+            shift = float(np.linalg.norm(r[:3, 3] - T[:3, 3]))
+            turn = rotation_error_deg(r, T)
+            refined = {"icp_shift": shift, "icp_turn": turn}
+            if shift <= conf.icp.max_refine_shift and turn <= conf.icp.max_refine_turn:
+                T = r
+                refined["icp_refined"] = 1
     if conf.refine:
         timings["refine"] = (time.perf_counter() - t2) * 1e3
-    return _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf, base)
+    est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf, base)
+    est.details.update(refined)
+    return est
 
 
 def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: PoseConfig, base) -> PoseEstimate:
@@ -314,9 +325,18 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: 
     support = {cands[c].name: int(k) for c, k in zip(support_idx, counts)}
     d_kf, a_kf = _keyframe_agreement(T, cands, support_idx)
     confidence = confidence_from_evidence(uniq, ratio, spread, conf)
+    details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf}
+    dev = None
+    if conf.depth_check and _icp_possible(query_depth, cands):
+        t0 = time.perf_counter()
+        dev = depth_evidence(query_depth, intr, cands, T, conf.icp)
+        base["timings"]["depth_check"] = (time.perf_counter() - t0) * 1e3
+        if dev is not None:
+            details.update({"depth_fitness": dev["fitness"], "depth_violation": dev["violation"],
+                            "depth_rmse": dev["rmse"]})
     est = PoseEstimate(False, None, confidence=confidence, inliers=uniq, method=method, T_attempt=T,
                        inlier_ratio=ratio, rmse=rmse, spread=spread, support=support,
-                       details={"keyframe_distance": d_kf, "keyframe_angle": a_kf}, **base)
+                       details=details, **base)
     min_inl = conf.min_inliers if method == "kabsch" else conf.pnp_min_inliers
     if uniq < min_inl:
         est.reason = f"low inliers ({uniq} < {min_inl})"
@@ -331,6 +351,12 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: 
     elif d_kf > conf.max_keyframe_distance or a_kf > conf.max_keyframe_angle:
         est.reason = (f"pose disagrees with its supporting keyframes ({d_kf:.2f} m, {a_kf:.0f} deg from "
                       f"the nearest)")
+    elif dev is not None and dev["fitness"] < conf.min_depth_fitness:
+        est.reason = (f"query depth does not fit the keyframes at this pose (fitness {dev['fitness']:.2f} < "
+                      f"{conf.min_depth_fitness:.2f})")
+    elif dev is not None and dev["violation"] > conf.max_depth_violation:
+        est.reason = (f"query depth crosses keyframe free space at this pose ({dev['violation']:.2f} > "
+                      f"{conf.max_depth_violation:.2f})")
     else:
         est.ok = True
         est.T_wc = T

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from oracle_eval import build_views, make_extractor, orthonormal  # noqa: E402
+from oracle_eval import build_views, make_extractor, orthonormal, parse_set  # noqa: E402
 
 from rgbd_reloc.runtime.frames import open_frames  # noqa: E402
 from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error  # noqa: E402
@@ -57,13 +57,14 @@ def collect(a):
     ext = make_extractor(a.features, a.max_features)
     idx = np.array([int(f.name) for f in src])
     T = np.array([v.T_wc for v in views])
-    rng = np.random.default_rng(a.seed)
-    base = PoseConfig(topk=5, threshold=a.threshold)
+    rng = np.random.default_rng(a.seed)            # gaps and far sets: the same whatever conditions run
+    img_rng = np.random.default_rng(a.seed + 1)    # image modifications
+    base = with_overrides(PoseConfig(topk=5, threshold=a.threshold), **parse_set(a.set))
     open_conf = with_overrides(base, **OPEN_GATE)
     conditions = {"normal": lambda im, r: im, "dark": lambda im, r: dark_modify(im, r)[0],
                   "black": black_modify, "nocolor": nocolor, "nodepth": lambda im, r: im}
     out = open(a.out, "w")
-    for k in range(0, len(src), a.every):
+    for k in range(a.start, len(src), a.every):
         fr = src[k]
         gt = orthonormal(fr.pose)
         gap = int(rng.integers(10, 41))
@@ -76,7 +77,9 @@ def collect(a):
         far = list(rng.choice(far_pool, 5, replace=False)) if len(far_pool) >= 5 else []
         color, depth = fr.color(), fr.depth()
         for cond, fn in conditions.items():
-            img = fn(color, rng)
+            if a.conditions and cond not in a.conditions:
+                continue
+            img = fn(color, img_rng)
             feats = ext(img)
             qdepth = None if cond == "nodepth" else depth
             for kind, cands in (("near", near), ("far", far if cond in ("normal", "nocolor", "nodepth") else [])):
@@ -160,8 +163,11 @@ def main(argv=None):
     c.add_argument("--features", default="xfeat")
     c.add_argument("--max-features", type=int, default=2048)
     c.add_argument("--every", type=int, default=3)
+    c.add_argument("--start", type=int, default=0, help="first keyframe (with --every: a disjoint subset)")
     c.add_argument("--threshold", type=float, default=0.03)
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--conditions", nargs="*", help="a subset of normal dark black nocolor nodepth")
+    c.add_argument("--set", nargs="*", help="PoseConfig overrides key=json (icp.key for IcpConfig)")
     c.add_argument("--out", required=True)
     f = sub.add_parser("fit")
     f.add_argument("jsonl")
