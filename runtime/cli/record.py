@@ -4,6 +4,8 @@
   reloc-record --out walk/ --max-frames 600 --format jpg
   reloc-record --out dry/ --replay some_frames/  no camera: replay frames through the same depthai
                                                  host pipeline (a dry run of the recorder)
+  reloc-record --out walk/ --poses traj.txt      attach poses: walk/poses.txt from a TUM trajectory
+                                                 (your robot's SLAM/odometry), interpolated per frame
 
 Colour is written as PNG (or JPEG), depth as uint16 millimetres registered to colour, intrinsics from
 the device calibration at the output resolution, timestamps from the device (depthai's host-synchronised
@@ -20,6 +22,8 @@ import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
+
+import numpy as np
 
 from ..frames import FrameFormatError, FrameWriter
 from ..oak import OakCamera, OakConfig, OakError, describe_device, import_depthai, replay_frames, require_device
@@ -52,6 +56,18 @@ class StopFlag:
             signal.signal(signal.SIGINT, self._old)
 
 
+def _unix_minus_dai_clock(dai) -> float:
+    """time.time() - dai.Clock.now() (depthai's host clock is the monotonic clock), best of 5 readings."""
+    best = None
+    for _ in range(5):
+        a = time.time()
+        c = dai.Clock.now().total_seconds()
+        b = time.time()
+        if best is None or b - a < best[0]:
+            best = (b - a, (a + b) / 2 - c)
+    return best[1]
+
+
 def open_stream(conf: OakConfig, stop, device_id: str | None = None, timeout: float = 2.0, replay=None,
                 replay_fps: float | None = None):
     """(context manager, frame iterator factory, description dict) for a device or a replayed directory.
@@ -79,17 +95,25 @@ def open_stream(conf: OakConfig, stop, device_id: str | None = None, timeout: fl
     cam = OakCamera(conf, dev)
     info = {"source": "oak", "device": describe_device(dev), "depthai": dai.__version__,
             "clock": "depthai host-synchronised capture time (dai.Clock = host CLOCK_MONOTONIC), seconds",
-            "unix_minus_clock_s": time.time() - time.monotonic()}
+            "unix_minus_clock_s": _unix_minus_dai_clock(dai)}
     return cam, info
 
 
 def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None, color_ext: str = ".png",
            device_id: str | None = None, timeout: float = 2.0, replay=None, replay_fps: float | None = None,
-           append: bool = False) -> Path:
-    """Record synchronised colour+depth frames into the native frame directory ``out_dir``; returns it."""
+           append: bool = False, clock: str = "unix") -> Path:
+    """Record synchronised colour+depth frames into the native frame directory ``out_dir``; returns it.
+
+    ``clock``: ``unix`` writes each frame's device capture time on the Unix clock (depthai's
+    host-synchronised capture time plus the Unix-minus-monotonic offset measured when recording starts),
+    which is what a robot's logs use; ``monotonic`` writes depthai's time as it is. A replay keeps the
+    replayed frames' timestamps.
+    """
     out_dir = Path(out_dir)
     if max_frames is not None and max_frames <= 0:
         raise OakError(f"--max-frames must be positive, got {max_frames}")
+    if clock not in ("unix", "monotonic"):
+        raise OakError(f"--clock must be unix or monotonic, got {clock!r}")
     conf.check()
     writer = None
     t0 = time.monotonic()
@@ -99,6 +123,11 @@ def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None
             with stream:
                 if getattr(stream, "info", None):
                     info.update(stream.info)
+                offset = 0.0
+                if replay is None and clock == "unix":
+                    offset = info["unix_minus_clock_s"]
+                    info["clock"] = ("Unix time of the device capture (depthai's host-synchronised capture time "
+                                     "+ unix_minus_clock_s)")
                 frames = stream.frames(stop)
                 try:
                     for fr in progress(frames, desc=f"record {out_dir.name}", total=max_frames):
@@ -107,7 +136,7 @@ def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None
                         if fr.color.shape[:2] != (writer.intrinsics.height, writer.intrinsics.width):
                             raise OakError(f"frame {fr.sequence}: resolution changed to {fr.color.shape[1]}x"
                                            f"{fr.color.shape[0]} during the recording")
-                        writer.add(fr.color, fr.depth_raw, timestamp=fr.timestamp, depth_is_raw=True)
+                        writer.add(fr.color, fr.depth_raw, timestamp=fr.timestamp + offset, depth_is_raw=True)
                         if max_frames is not None and writer.count >= max_frames:
                             break
                 finally:
@@ -133,6 +162,59 @@ def _open_writer(out_dir: Path, fr, info: dict, conf: OakConfig, stream, color_e
                        extra_meta={"recording": meta})
 
 
+def parse_pose7(text: str):
+    """'tx ty tz qx qy qz qw' (spaces or commas) -> 4x4."""
+    from ..geometry import pose_from_tum
+    try:
+        vals = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        vals = []
+    if len(vals) != 7 or np.linalg.norm(vals[3:]) < 1e-9:
+        raise OakError(f"--camera-in-body: expected 'tx ty tz qx qy qz qw', got {text!r}")
+    return pose_from_tum(vals)
+
+
+def attach_poses(frames_dir, trajectory, time_offset: float = 0.0, T_body_camera=None,
+                 max_gap: float = 0.1) -> tuple[int, int]:
+    """Write ``frames_dir/poses.txt`` from a TUM trajectory (``timestamp tx ty tz qx qy qz qw``).
+
+    Each frame gets the trajectory's pose at its timestamp + ``time_offset`` (linear/slerp between the
+    two samples around it; none when they are more than ``max_gap`` s apart or the frame lies outside
+    the trajectory), times ``T_body_camera`` (the camera's optical frame in the trajectory's body
+    frame) when the trajectory is of a robot body rather than of the camera. Returns (posed, frames).
+    """
+    from ..frames import open_frames
+    from ..geometry import interpolate_pose, read_tum_trajectory, tum_line
+    src = open_frames(frames_dir)
+    if src.layout != "native":
+        raise OakError(f"{frames_dir}: poses are attached to a native frame directory (reloc-record's), "
+                       f"this one is {src.layout}")
+    try:
+        ts, Ts = read_tum_trajectory(trajectory)
+    except FileNotFoundError:
+        raise OakError(f"{trajectory}: trajectory file not found") from None
+    except ValueError as e:
+        raise OakError(str(e)) from None
+    if len(ts) < 2:
+        raise OakError(f"{trajectory}: a trajectory needs at least two poses, it has {len(ts)}")
+    order = np.argsort(ts)
+    ts, Ts = ts[order], Ts[order]
+    lines = []
+    for fr in src:
+        T = interpolate_pose(ts, Ts, fr.timestamp + time_offset, max_gap=max_gap)
+        if T is not None:
+            lines.append(tum_line(fr.timestamp, T if T_body_camera is None else T @ T_body_camera))
+    if not lines:
+        first, last = src[0].timestamp + time_offset, src[len(src) - 1].timestamp + time_offset
+        raise OakError(f"{trajectory}: covers {ts[0]:.3f}..{ts[-1]:.3f} s, the frames {first:.3f}..{last:.3f} s "
+                       "(with the offset): no frame falls inside it; check the clock (--poses-offset)")
+    out = Path(frames_dir) / "poses.txt"
+    tmp = out.with_name(".poses.txt.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(out)
+    return len(lines), len(src)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="reloc-record", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -155,16 +237,41 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--replay", default=None, metavar="DIR",
                     help="no camera: replay this frame directory through the depthai host pipeline (dry run)")
     ap.add_argument("--replay-fps", type=float, default=None, help="pace --replay at this rate (default: as fast as possible)")
+    ap.add_argument("--clock", choices=["unix", "monotonic"], default="unix",
+                    help="timestamps written: the device capture time on the Unix clock (default, as robot logs) "
+                         "or on depthai's monotonic host clock")
+    g = ap.add_argument_group("attaching poses to a recording (no camera needed)")
+    g.add_argument("--poses", default=None, metavar="TRAJECTORY",
+                   help="do not record: write --out/poses.txt from this TUM trajectory "
+                        "(timestamp tx ty tz qx qy qz qw, e.g. your robot's SLAM or odometry), interpolated "
+                        "at each frame's timestamp")
+    g.add_argument("--poses-offset", type=float, default=0.0,
+                   help="seconds added to the frame timestamps to get trajectory time (default 0)")
+    g.add_argument("--poses-max-gap", type=float, default=0.1,
+                   help="no pose for a frame whose trajectory samples are further apart than this (s, default 0.1)")
+    g.add_argument("--camera-in-body", default=None, metavar="'TX TY TZ QX QY QZ QW'",
+                   help="the camera's optical frame (x right, y down, z forward) in the trajectory's body frame, "
+                        "when the trajectory is of the robot rather than of the camera")
     return ap
 
 
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
+    if a.poses is not None:
+        try:
+            T_bc = parse_pose7(a.camera_in_body) if a.camera_in_body else None
+            n, total = attach_poses(a.out, a.poses, a.poses_offset, T_bc, a.poses_max_gap)
+        except (OakError, FrameFormatError, OSError) as e:
+            print(f"reloc-record: error: {e}", file=sys.stderr)
+            return 2
+        print(f"wrote {Path(a.out) / 'poses.txt'}: {n} of {total} frames posed"
+              + ("" if n == total else " (build the map with reloc-map build --skip-unposed)"))
+        return 0
     conf = OakConfig(width=a.width, height=a.height, fps=a.fps, color_type=a.color_type,
                      undistort=not a.no_undistort, preset=a.preset.upper())
     try:
         record(a.out, conf, max_frames=a.max_frames, color_ext="." + a.format, device_id=a.device,
-               timeout=a.timeout, replay=a.replay, replay_fps=a.replay_fps, append=a.append)
+               timeout=a.timeout, replay=a.replay, replay_fps=a.replay_fps, append=a.append, clock=a.clock)
     except (OakError, FrameFormatError, FileExistsError, OSError) as e:
         print(f"reloc-record: error: {e}", file=sys.stderr)
         return 2
