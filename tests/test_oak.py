@@ -445,6 +445,13 @@ def test_the_device_pipeline_uses_only_names_this_depthai_has():
         oak.build_rgbd_pipeline(dai.Pipeline(createImplicitDevice=False), oak.OakConfig())
 
 
+def _orthonormal(T):
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ Vt
+    return out
+
+
 def test_poses_from_a_robot_trajectory_are_attached_to_a_recording(kitchen, tmp_path):
     from rgbd_reloc.runtime.cli.record import main
     from rgbd_reloc.runtime.geometry import inv_se3, quat_from_R, se3, rotvec_to_R, write_tum_trajectory
@@ -458,8 +465,9 @@ def test_poses_from_a_robot_trajectory_are_attached_to_a_recording(kitchen, tmp_
     R_bc = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]) @ rotvec_to_R(np.array([0.0, 0.02, 0.0]))
     T_bc = se3(R_bc, np.array([0.10, 0.0, 0.20]))
     t0 = 1.7e9
+    gt = [_orthonormal(fr.pose) for fr in src]       # 7-Scenes' rotations are orthonormal to ~1e-4 only
     ts = [t0 + fr.timestamp for fr in src][::2]
-    Tb = [fr.pose @ inv_se3(T_bc) for fr in src][::2]
+    Tb = [T @ inv_se3(T_bc) for T in gt][::2]
     write_tum_trajectory(tmp_path / "odom.txt", ts, Tb)
     q = quat_from_R(T_bc[:3, :3])
     pose7 = " ".join(f"{v:.12f}" for v in [*T_bc[:3, 3], *q])
@@ -467,10 +475,10 @@ def test_poses_from_a_robot_trajectory_are_attached_to_a_recording(kitchen, tmp_
                  "--camera-in-body", pose7]) == 0
     got = open_frames(rec)
     assert sum(f.pose is not None for f in got) == 21
-    for fr, g in zip(src, got):
-        exact = fr.index % 2 == 0          # (7-Scenes' rotations are orthonormal to ~1e-4 only)
-        assert translation_error(g.pose, fr.pose) < (1e-4 if exact else 0.01)
-        assert rotation_error_deg(g.pose, fr.pose) < (0.02 if exact else 1.0)
+    for fr, T, g in zip(src, gt, got):
+        exact = fr.index % 2 == 0
+        assert translation_error(g.pose, T) < (1e-6 if exact else 0.01)
+        assert rotation_error_deg(g.pose, T) < (1e-3 if exact else 1.0)
     # The wrong clock: no frame inside the trajectory, said clearly.
     assert main(["--out", str(rec), "--poses", str(tmp_path / "odom.txt")]) == 2
     assert main(["--out", str(rec), "--poses", str(tmp_path / "missing.txt")]) == 2
