@@ -6,6 +6,7 @@ message within about 2 s when none is attached, before the map is loaded), then 
 prints one line per frame as its pose is estimated. ``out_dir`` receives ``results.jsonl`` (one line
 per frame, the fields of reloc-run's) and ``poses.txt`` (TUM lines of the localized frames), both
 written as they come; ``record_dir`` also receives the frames as a native frame directory.
+Timestamps are the device capture times on the Unix clock, as ``reloc-record`` writes them.
 ``replay=DIR`` runs the same loop on a recorded frame directory through depthai's host-only pipeline
 (no device), which is how it is tested here.
 """
@@ -26,9 +27,9 @@ from .oak import OakCamera, OakConfig, OakError
 LIVE_FORMAT = "rgbd-reloc-live/1"
 
 
-def format_result(fr, rec: dict) -> str:
+def format_result(sequence: int, timestamp: float, rec: dict) -> str:
     """The line printed for one frame."""
-    head = f"{fr.sequence:6d} t={fr.timestamp:.3f}"
+    head = f"{sequence:6d} t={timestamp:.3f}"
     ms = rec.get("timings_ms", {}).get("total")
     tail = f"  {ms:.0f} ms" if ms is not None else ""
     if rec.get("ok"):
@@ -84,6 +85,8 @@ def run_live(map_path, out_dir=None, record_dir=None, *, conf: OakConfig | None 
                 (od / "run.json").write_text(json.dumps(settings, indent=1, default=str) + "\n")
                 res_f = open(od / "results.jsonl", "a")
                 poses_f = open(od / "poses.txt", "a")
+            # Timestamps on the Unix clock, as reloc-record writes them (a replay keeps its own).
+            offset = info.get("unix_minus_clock_s", 0.0) if replay is None else 0.0
             try:
                 with stream:
                     frames = stream.frames(stopped)
@@ -92,20 +95,21 @@ def run_live(map_path, out_dir=None, record_dir=None, *, conf: OakConfig | None 
                             if record_dir is not None and writer is None:
                                 writer = FrameWriter(record_dir, fr.intrinsics, depth_scale=1000, color_ext=color_ext,
                                                      extra_meta={"recording": dict(info, intrinsics_source=fr.intrinsics_source)})
+                            t = fr.timestamp + offset
                             if writer is not None:
-                                writer.add(fr.color, fr.depth_raw, timestamp=fr.timestamp, depth_is_raw=True)
-                            rec = {"name": f"{fr.sequence:06d}", "index": n, "timestamp": fr.timestamp}
+                                writer.add(fr.color, fr.depth_raw, timestamp=t, depth_is_raw=True)
+                            rec = {"name": f"{fr.sequence:06d}", "index": n, "timestamp": round(t, 6)}
                             try:
                                 rec.update(loc.localize(fr.color, fr.depth, fr.intrinsics).to_dict())
                             except ValueError as e:  # a frame the localizer refuses: recorded, and we go on
                                 rec.update({"ok": False, "status": "error", "reason": str(e), "pose": None,
                                             "retrieved": []})
-                            print(format_result(fr, rec), file=out, flush=True)
+                            print(format_result(fr.sequence, t, rec), file=out, flush=True)
                             if res_f is not None:
                                 res_f.write(json.dumps(rec) + "\n")
                                 res_f.flush()
                                 if rec.get("ok"):
-                                    poses_f.write(tum_line(fr.timestamp, np.asarray(rec["pose"])) + "\n")
+                                    poses_f.write(tum_line(t, np.asarray(rec["pose"])) + "\n")
                                     poses_f.flush()
                             n += 1
                             n_ok += bool(rec.get("ok"))
