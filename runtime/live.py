@@ -66,7 +66,7 @@ def run_live(map_path, out_dir=None, record_dir=None, *, conf: OakConfig | None 
     from .frames import FrameWriter
     out = out or sys.stdout
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
-    conf = conf or OakConfig()
+    conf = conf or OakConfig(queue_size=1)   # localizing is slower than the camera: always the newest frame
     localizer_kwargs = {k: v for k, v in localizer_kwargs.items() if v is not None}
     n = n_ok = 0
     t_start = time.monotonic()

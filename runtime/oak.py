@@ -344,6 +344,7 @@ class OakConfig:
     undistort: bool = True              # the runtime's pinhole model has no distortion
     preset: str = "DEFAULT"             # dai.node.StereoDepth.PresetMode
     frame_timeout_s: float = 10.0       # no synchronised pair for this long: give up with a message
+    queue_size: int = 8                 # host queue; older frames are dropped when full (1: always the newest)
 
     def check(self) -> None:
         if self.width <= 0 or self.height <= 0 or self.width % 16:
@@ -401,8 +402,21 @@ def group_to_rgbd(group, fallback_intrinsics: Intrinsics | None = None, color_ke
         intr = fallback_intrinsics if (fallback_intrinsics.width, fallback_intrinsics.height) == (w, h) \
             else fallback_intrinsics.scaled(w, h)
         source = "calibration"
-    return RgbdFrame(int(cf.getSequenceNum()), imgframe_timestamp(cf, "host"), imgframe_timestamp(cf, "device"),
-                     color, raw, intr, source)
+    out = RgbdFrame(int(cf.getSequenceNum()), imgframe_timestamp(cf, "host"), imgframe_timestamp(cf, "device"),
+                    color, raw, intr, source)
+    di = intrinsics_from_imgframe(df)
+    if di is not None and (di.width, di.height) == (w, h):
+        out.extra["depth_intrinsics"] = di
+        gap = max(abs(a - b) for a, b in zip((di.fx, di.fy, di.cx, di.cy), (intr.fx, intr.fy, intr.cx, intr.cy)))
+        if gap > 1.0:
+            out.extra["alignment_warning"] = (f"depth frame's intrinsics differ from colour's by {gap:.1f} px "
+                                              f"(depth {di}, colour {intr}): depth may not be aligned to colour")
+    return out
+
+
+def dropped_between(previous: int | None, sequence: int) -> int:
+    """Frames the camera numbered between two received ones (dropped on the way)."""
+    return 0 if previous is None or sequence <= previous else sequence - previous - 1
 
 
 def _timedelta(seconds: float):
@@ -442,7 +456,7 @@ def build_rgbd_pipeline(pipeline, conf: OakConfig, platform=None):
         stereo.setDepthAlign(cs)
         color_out.link(stereo.inputAlignTo)
         stereo.depth.link(sync.inputs["depth"])
-    return sync.out.createOutputQueue(maxSize=8, blocking=False)
+    return sync.out.createOutputQueue(maxSize=max(1, int(conf.queue_size)), blocking=False)
 
 
 def iter_groups(queue, stop: Callable[[], bool], timeout_s: float, poll_s: float = 0.25,

@@ -266,6 +266,38 @@ def test_intrinsics_travel_with_the_frame():
                        atol=1e-3)
 
 
+def test_a_synchronised_group_becomes_one_rgbd_frame(kitchen):
+    fr = kitchen[100]
+    intr = kitchen.intrinsics
+    raw = np.where(fr.depth_raw() == 65535, 0, fr.depth_raw()).astype(np.uint16)
+    g = dai.MessageGroup()
+    g["color"] = oak.color_to_imgframe(fr.color(), "BGR888i", 3.25, 41, intr)
+    g["depth"] = oak.depth_to_imgframe(raw, 3.25, 41, intr)
+    r = oak.group_to_rgbd(g)
+    assert (r.sequence, r.timestamp, r.intrinsics, r.intrinsics_source) == (41, 3.25, intr, "frame")
+    np.testing.assert_array_equal(r.depth_raw, raw)
+    assert "alignment_warning" not in r.extra
+    # Depth at half resolution (same aspect) is brought to the colour's size, nearest neighbour; depth
+    # whose intrinsics disagree with colour's is flagged; colour without intrinsics takes the calibration's.
+    half = cv2.resize(raw, (320, 240), interpolation=cv2.INTER_NEAREST)
+    shifted = Intrinsics(640, 480, intr.fx, intr.fy, intr.cx + 12.0, intr.cy)
+    g = dai.MessageGroup()
+    g["color"] = oak.color_to_imgframe(fr.color(), "BGR888i", 3.25, 41)
+    g["depth"] = oak.depth_to_imgframe(half, 3.25, 41, None)
+    calib = Intrinsics(1280, 960, 2 * intr.fx, 2 * intr.fy, 2 * intr.cx + 0.5, 2 * intr.cy + 0.5)
+    r = oak.group_to_rgbd(g, calib)
+    assert r.depth_raw.shape == (480, 640) and r.intrinsics_source == "calibration"
+    np.testing.assert_array_equal(r.depth_raw[::2, ::2], half)
+    assert np.allclose([r.intrinsics.fx, r.intrinsics.cx], [intr.fx, intr.cx])
+    g["depth"] = oak.depth_to_imgframe(raw, 3.25, 41, shifted)
+    g["color"] = oak.color_to_imgframe(fr.color(), "BGR888i", 3.25, 41, intr)
+    assert "12.0 px" in oak.group_to_rgbd(g).extra["alignment_warning"]
+    g["depth"] = oak.depth_to_imgframe(raw[:, :600].copy(), 3.25, 41)
+    with pytest.raises(oak.OakError, match="not aligned"):
+        oak.group_to_rgbd(g)
+    assert oak.dropped_between(None, 5) == 0 and oak.dropped_between(5, 6) == 0 and oak.dropped_between(5, 9) == 3
+
+
 # --------------------------------------------------------------------------- host-only pipeline
 
 

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from ..frames import FrameFormatError, FrameWriter
-from ..oak import OakCamera, OakConfig, OakError, describe_device, import_depthai, replay_frames, require_device
+from ..oak import (OakCamera, OakConfig, OakError, describe_device, dropped_between, import_depthai, replay_frames,
+                   require_device)
 from .common import progress
 
 
@@ -116,6 +117,7 @@ def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None
         raise OakError(f"--clock must be unix or monotonic, got {clock!r}")
     conf.check()
     writer = None
+    dropped, last_seq = 0, None
     t0 = time.monotonic()
     with StopFlag() as stop:
         stream, info = open_stream(conf, stop, device_id, timeout, replay, replay_fps)
@@ -132,7 +134,12 @@ def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None
                 try:
                     for fr in progress(frames, desc=f"record {out_dir.name}", total=max_frames):
                         if writer is None:
+                            if "alignment_warning" in fr.extra:
+                                info["alignment_warning"] = fr.extra["alignment_warning"]
+                                print(f"reloc-record: warning: {fr.extra['alignment_warning']}", file=sys.stderr)
                             writer = _open_writer(out_dir, fr, info, conf, stream, color_ext, append)
+                        dropped += dropped_between(last_seq, fr.sequence)
+                        last_seq = fr.sequence
                         if fr.color.shape[:2] != (writer.intrinsics.height, writer.intrinsics.width):
                             raise OakError(f"frame {fr.sequence}: resolution changed to {fr.color.shape[1]}x"
                                            f"{fr.color.shape[0]} during the recording")
@@ -146,7 +153,8 @@ def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None
                 writer.close()
     n = 0 if writer is None else writer.count
     dt = time.monotonic() - t0
-    print(f"wrote {n} frames to {out_dir} in {dt:.1f} s ({n / dt if dt > 0 else 0:.1f} frames/s)"
+    print(f"wrote {n} frames to {out_dir} in {dt:.1f} s ({n / dt if dt > 0 else 0:.1f} frames/s"
+          + (f", {dropped} dropped: the disk or the host was slower than the camera" if dropped else "") + ")"
           + (" (stopped by Ctrl-C)" if stop.set else ""), file=sys.stderr)
     if writer is None:
         raise OakError("no frame was recorded")
