@@ -35,8 +35,9 @@ def match_image(query_bgr: np.ndarray, key_bgr: np.ndarray, q_uv: np.ndarray, k_
         cv2.circle(canvas, p0, 2, GREEN if ok else RED, -1, cv2.LINE_AA)
         cv2.circle(canvas, p1, 2, GREEN if ok else RED, -1, cv2.LINE_AA)
     if title:
-        cv2.putText(canvas, title, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, BLACK, 3, cv2.LINE_AA)
-        cv2.putText(canvas, title, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, WHITE, 1, cv2.LINE_AA)
+        banner = np.zeros((26, canvas.shape[1], 3), np.uint8)
+        cv2.putText(banner, title, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
+        canvas = np.concatenate([banner, canvas], axis=0)
     return canvas
 
 

@@ -147,7 +147,8 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
                 r = loc.localize(color, depth, fr.intrinsics)
                 rec.update(r.to_dict())
                 if viz is not None and r.retrieved:
-                    _viz_matches(loc, color, r, viz / f"{fr.name}.png", match_image, write_png)
+                    _viz_matches(loc, color, depth, fr.intrinsics, r, viz / f"{fr.name}.png", match_image,
+                                 write_png)
             except (FrameFormatError, ValueError) as e:
                 rec.update({"ok": False, "status": "error", "reason": str(e), "pose": None, "retrieved": []})
             f.write(json.dumps(rec) + "\n")
@@ -184,18 +185,28 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
     return summary
 
 
-def _viz_matches(loc: Localizer, color, r, path, match_image, write_png) -> None:
-    """Query vs its top retrieved keyframe, mutual-ratio matches (recomputed for the picture)."""
+def _viz_matches(loc: Localizer, color, depth, intr, r, path, match_image, write_png, max_lines: int = 200) -> None:
+    """Query vs its top retrieved keyframe: mutual-ratio matches (recomputed for the picture), green
+    where the reported pose maps the query's 3D point within 5 cm of the keyframe's, red elsewhere."""
+    from ..geometry import lift_keypoints, transform
     from ..matching import match_mutual
     k = loc.map.index_of(r.retrieved[0])
     fq = loc.extractor(color)
     fk = loc.map.features(k)
     m = np.asarray(match_mutual(fq, fk, ratio=loc.pose_config.ratio_binary if fq.binary else loc.pose_config.ratio))
+    m = m.reshape(-1, 2)[:max_lines]
+    good = np.zeros(len(m), bool)
+    if r.ok and depth is not None and len(m):
+        pq, vq = lift_keypoints(fq.keypoints[m[:, 0]], depth, intr)
+        pk, vk = loc.map.points(k)
+        d = np.linalg.norm(transform(r.pose, pq) - pk[m[:, 1]], axis=1)
+        good = vq & vk[m[:, 1]] & (d < 0.05)
     small = np.asarray(loc.map.color_small[k])
     s = small.shape[1] / loc.map.intrinsics.width
-    title = f"{r.status} {r.reason[:40]} inliers {r.inliers} alpha {r.alpha:.2f} -> {r.retrieved[0]}"
+    title = (f"{r.status}{': ' + r.reason[:60] if r.reason else ''} | {r.method} inliers {r.inliers} | "
+             f"alpha {r.alpha:.2f} | top-1 {r.retrieved[0]} | green: consistent with the pose")
     img = match_image(color, small, fq.keypoints[m[:, 0]] if len(m) else np.zeros((0, 2)),
-                      fk.keypoints[m[:, 1]] * s if len(m) else np.zeros((0, 2)), title=title)
+                      fk.keypoints[m[:, 1]] * s if len(m) else np.zeros((0, 2)), inlier=good, title=title)
     write_png(path, img)
 
 
