@@ -173,47 +173,79 @@ def query_points(depth: np.ndarray, intr: Intrinsics, stride: int, max_range: fl
 # --------------------------------------------------------------------------- association and ICP
 
 
-def _associate(Pw: np.ndarray, targets, thr: float):
-    """For each target: the indices of source points associated, their target points and normals."""
-    out = []
-    for tg in targets:
-        pc = transform(tg.T_cw, Pw)
-        z = pc[:, 2]
+class _Stack:
+    """The targets of one query stacked, so that association is one set of array operations."""
+
+    def __init__(self, targets):
+        self.targets = list(targets)
+        self.R = np.stack([t.T_cw[:3, :3] for t in self.targets])           # (K, 3, 3) world -> keyframe
+        self.t = np.stack([t.T_cw[:3, 3] for t in self.targets])            # (K, 3)
+        col = lambda f: np.array([f(t.intr) for t in self.targets], np.float64)[:, None]  # noqa: E731
+        self.fx, self.fy = col(lambda i: i.fx), col(lambda i: i.fy)
+        self.cx, self.cy = col(lambda i: i.cx), col(lambda i: i.cy)
+        self.w, self.h = col(lambda i: i.width), col(lambda i: i.height)
+        sizes = [t.intr.width * t.intr.height for t in self.targets]
+        self.off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)[:, None]
+        self.Pw = np.concatenate([t.Pw for t in self.targets])
+        self.Nw = np.concatenate([t.Nw for t in self.targets])
+        self.valid = np.concatenate([t.valid for t in self.targets])
+        self.depth = np.concatenate([t.depth.reshape(-1) for t in self.targets])
+
+    def __len__(self):
+        return len(self.targets)
+
+    def project(self, Pw: np.ndarray):
+        """Depth in each keyframe (K, N), whether the point falls inside its image, and the pixel index."""
+        pc = np.einsum("kij,nj->kni", self.R, Pw) + self.t[:, None, :]
+        z = pc[..., 2]
         front = z > 1e-3
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.rint(tg.intr.fx * pc[:, 0] / z + tg.intr.cx)
-            v = np.rint(tg.intr.fy * pc[:, 1] / z + tg.intr.cy)
-        inside = front & (u >= 0) & (v >= 0) & (u < tg.intr.width) & (v < tg.intr.height)
-        idx = np.flatnonzero(inside)
-        pix = v[idx].astype(np.int64) * tg.intr.width + u[idx].astype(np.int64)
-        good = tg.valid[pix]
-        idx, pix = idx[good], pix[good]
-        q = tg.Pw[pix]
-        n = tg.Nw[pix]
-        dist = np.linalg.norm(Pw[idx] - q, axis=1)
-        close = dist < thr
-        out.append((idx[close], q[close], n[close], pc, inside))
-    return out
+        zs = np.where(front, z, 1.0)
+        u = np.rint(self.fx * pc[..., 0] / zs + self.cx)
+        v = np.rint(self.fy * pc[..., 1] / zs + self.cy)
+        inside = front & (u >= 0) & (v >= 0) & (u < self.w) & (v < self.h)
+        pix = np.where(inside, self.off + v.astype(np.int64) * self.w.astype(np.int64) + u.astype(np.int64), 0)
+        return z, inside, pix
+
+
+def _stack(targets) -> _Stack:
+    return targets if isinstance(targets, _Stack) else _Stack(targets)
+
+
+def _associate(Pw: np.ndarray, st: _Stack, thr: float, proj=None):
+    """Source indices, target points and normals of the projective associations closer than thr
+    (a source point may associate in several keyframes)."""
+    z, inside, pix = proj if proj is not None else st.project(Pw)
+    ok = inside & st.valid[pix]
+    k, i = np.nonzero(ok)
+    p = pix[k, i]
+    q = st.Pw[p]
+    close = np.einsum("ij,ij->i", Pw[i] - q, Pw[i] - q) < thr * thr
+    return i[close], q[close], st.Nw[p[close]]
+
+
+def _free_space(st: _Stack, proj):
+    """Per source point: seen by some keyframe (its pixel has depth), and lying in a keyframe's free
+    space (well in front of the surface that keyframe saw along that ray)."""
+    z, inside, pix = proj
+    zt = np.where(inside, st.depth[pix], 0.0)
+    seen = inside & (zt > 0)
+    viol = seen & (z < zt - (0.05 + 0.03 * zt))
+    return seen.any(0), viol.any(0)
 
 
 def _gn_step(Pw: np.ndarray, assoc, huber: float, center: np.ndarray):
     """One Gauss-Newton step of the point-to-plane error; returns (delta 6-vector, H, residuals)."""
-    rows_J, rows_r = [], []
-    for idx, q, n, _, _ in assoc:
-        if len(idx) == 0:
-            continue
-        p = Pw[idx] - center
-        r = ((Pw[idx] - q) * n).sum(1)
-        rows_J.append(np.concatenate([np.cross(p, n), n], axis=1))
-        rows_r.append(r)
-    if not rows_r:
+    idx, q, n = assoc
+    if len(idx) == 0:
         return None, None, np.zeros(0)
-    J = np.concatenate(rows_J)
-    r = np.concatenate(rows_r)
+    p = Pw[idx]
+    r = np.einsum("ij,ij->i", p - q, n)
+    J = np.concatenate([np.cross(p - center, n), n], axis=1)
     a = np.abs(r)
     w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12))
-    H = (J * w[:, None]).T @ J
-    g = (J * w[:, None]).T @ r
+    Jw = J * w[:, None]
+    H = Jw.T @ J
+    g = Jw.T @ r
     H_d = H + 1e-6 * np.trace(H) / 6 * np.eye(6)
     try:
         delta = -np.linalg.solve(H_d, g)
@@ -231,10 +263,11 @@ def _apply(T: np.ndarray, delta: np.ndarray, center: np.ndarray) -> np.ndarray:
 def align(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, iterations: int,
           huber: float = 0.02) -> np.ndarray:
     """Point-to-plane ICP of camera-frame points against the targets from T_init; returns T_wc."""
+    st = _stack(targets)
     T = np.asarray(T_init, np.float64).copy()
     for _ in range(int(iterations)):
         Pw = transform(T, src_cam)
-        assoc = _associate(Pw, targets, threshold)
+        assoc = _associate(Pw, st, threshold)
         center = Pw.mean(0)
         delta, _, r = _gn_step(Pw, assoc, huber, center)
         if delta is None or len(r) < 6:
@@ -247,27 +280,17 @@ def align(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, it
 
 def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float) -> dict:
     """Fitness evidence of a pose: fitness, rmse, free-space violation, constraint, inlier count."""
+    st = _stack(targets)
     Pw = transform(T, src_cam)
     n = len(Pw)
-    assoc = _associate(Pw, targets, inlier_distance)
+    proj = st.project(Pw)
+    idx, q, nrm = _associate(Pw, st, inlier_distance, proj)
     on_surface = np.zeros(n, bool)
-    visible = np.zeros(n, bool)
-    violating = np.zeros(n, bool)
-    res_all = []
-    for (idx, q, nrm, pc, inside), tg in zip(assoc, targets):
-        on_surface[idx] = True
-        res_all.append(((Pw[idx] - q) * nrm).sum(1))
-        ii = np.flatnonzero(inside)
-        z = pc[ii, 2]
-        u = np.rint(tg.intr.fx * pc[ii, 0] / z + tg.intr.cx).astype(np.int64)
-        v = np.rint(tg.intr.fy * pc[ii, 1] / z + tg.intr.cy).astype(np.int64)
-        zt = tg.depth[v, u]
-        seen = zt > 0
-        visible[ii[seen]] = True
-        violating[ii[seen & (z < zt - (0.05 + 0.03 * zt))]] = True
-    r = np.concatenate(res_all) if res_all else np.zeros(0)
+    on_surface[idx] = True
+    visible, violating = _free_space(st, proj)
+    r = np.einsum("ij,ij->i", Pw[idx] - q, nrm)
     center = Pw.mean(0) if n else np.zeros(3)
-    _, H, _ = _gn_step(Pw, assoc, 1e9, center)
+    _, H, _ = _gn_step(Pw, (idx, q, nrm), 1e9, center)
     constraint = 0.0
     if H is not None and len(r) > 0:
         constraint = float(np.linalg.eigvalsh(H[3:, 3:] / len(r))[0])
@@ -292,23 +315,13 @@ def _same_pose(A: np.ndarray, B: np.ndarray, t: float = 0.03, deg: float = 2.0) 
     return float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < t and rotation_error_deg(A, B) < deg
 
 
-def _quick_score(src: np.ndarray, targets, T: np.ndarray, thr: float) -> float:
+def _quick_score(src: np.ndarray, st: _Stack, T: np.ndarray, thr: float) -> float:
     """Share of points near a keyframe surface minus share in keyframe free space (no ICP)."""
     Pw = transform(T, src)
+    proj = st.project(Pw)
     on = np.zeros(len(Pw), bool)
-    bad = np.zeros(len(Pw), bool)
-    for idx, _, _, _, _ in _associate(Pw, targets, thr):
-        on[idx] = True
-    for tg in targets:
-        pc = transform(tg.T_cw, Pw)
-        z = pc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.rint(tg.intr.fx * pc[:, 0] / z + tg.intr.cx)
-            v = np.rint(tg.intr.fy * pc[:, 1] / z + tg.intr.cy)
-        ok = (z > 1e-3) & (u >= 0) & (v >= 0) & (u < tg.intr.width) & (v < tg.intr.height)
-        ii = np.flatnonzero(ok)
-        zt = tg.depth[v[ii].astype(np.int64), u[ii].astype(np.int64)]
-        bad[ii[(zt > 0) & (z[ii] < zt - (0.05 + 0.03 * zt))]] = True
+    on[_associate(Pw, st, thr, proj)[0]] = True
+    _, bad = _free_space(st, proj)
     return float(on.mean() - (bad & ~on).mean())
 
 
@@ -322,7 +335,7 @@ def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.G
     offs = [np.array(o) for o in np.stack(np.meshgrid([-s, 0, s], [-s, 0, s], [-s, 0, s]), -1).reshape(-1, 3)
             if np.any(o)]
     scored = []
-    for tg in targets[: conf.search_candidates]:
+    for tg in targets.targets[: conf.search_candidates]:
         for o in offs:
             T = tg.T_wc.copy()
             T[:3, 3] += tg.T_wc[:3, :3] @ o
@@ -338,6 +351,7 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
     if not targets:
         return IcpResult(False, None, reason="no keyframe depth for ICP")
+    targets = _Stack(targets)
     if query_depth is None or not (np.asarray(query_depth) > 0).any():
         return IcpResult(False, None, reason="no valid query depth")
     rng = np.random.default_rng(conf.seed)
@@ -345,7 +359,7 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
               for s in conf.strides]
     if len(levels[-1]) < 50:
         return IcpResult(False, None, reason=f"too little valid query depth ({len(levels[-1])} points)")
-    hyps = [t.T_wc.copy() for t in targets] + [np.asarray(h, np.float64) for h in (extra_hypotheses or [])]
+    hyps = [t.T_wc.copy() for t in targets.targets] + [np.asarray(h, np.float64) for h in (extra_hypotheses or [])]
     hyps += _grid_hypotheses(levels[0], targets, conf, rng)
     # coarse level for every hypothesis, keep the best few
     scored = []
@@ -390,6 +404,7 @@ def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_i
     targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
     if not targets or query_depth is None:
         return None
+    targets = _Stack(targets)
     rng = np.random.default_rng(conf.seed)
     n = len(conf.strides)
     lv = range(n) if all_levels else range(max(n - conf.refine_levels, 0), n)
@@ -409,6 +424,7 @@ def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
     if not targets or query_depth is None:
         return None
+    targets = _Stack(targets)
     rng = np.random.default_rng(conf.seed)
     src = _subsample(query_points(query_depth, intrinsics, conf.strides[-1], conf.max_range), conf.max_points, rng)
     if len(src) < 50:

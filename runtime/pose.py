@@ -67,7 +67,7 @@ class PoseConfig:
     pnp_reprojection_px: float = 6.0
     pnp_iterations: int = 1000
     # refinement: "" | "pnp" | "icp" | "pnp+icp"
-    refine: str = ""
+    refine: str = "icp"
     # gate (calibrated on map frames, docs/pose.md)
     min_correspondences: int = 8
     min_inliers: int = 12                # unique query keypoints among the inliers
