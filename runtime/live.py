@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from .geometry import tum_line
-from .oak import OakCamera, OakConfig, OakError
+from .oak import OakConfig, OakError
 
 LIVE_FORMAT = "rgbd-reloc-live/1"
 
@@ -133,4 +133,4 @@ def run_live(map_path, out_dir=None, record_dir=None, *, conf: OakConfig | None 
     return 0
 
 
-__all__ = ["run_live", "format_result", "OakCamera"]
+__all__ = ["run_live", "format_result"]

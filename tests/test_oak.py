@@ -324,6 +324,35 @@ def test_host_pipeline_replays_frames_through_sync_unchanged(kitchen):
     assert time.monotonic() - t0 < 10
 
 
+def test_a_stream_that_stops_pairing_ends_with_a_message_not_a_hang():
+    """Colour arrives but depth never does: Sync pairs nothing, and the reader gives up after its timeout."""
+    class ColourOnly(dai.node.ThreadedHostNode):
+        def __init__(self):
+            super().__init__()
+            self.color = self.createOutput()
+            self.depth = self.createOutput()
+
+        def run(self):
+            for i in range(3):
+                self.color.send(oak.color_to_imgframe(np.zeros((48, 64, 3), np.uint8), "BGR888i", i / 30, i))
+
+    p = dai.Pipeline(createImplicitDevice=False)
+    src = p.create(ColourOnly)
+    sync = p.create(dai.node.Sync)
+    sync.setRunOnHost(True)
+    src.color.link(sync.inputs["color"])
+    src.depth.link(sync.inputs["depth"])
+    q = sync.out.createOutputQueue()
+    p.start()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(oak.OakError, match="no synchronised colour\+depth frames for 1 s"):
+            list(oak.iter_groups(q, lambda: False, timeout_s=1.0))
+        assert time.monotonic() - t0 < 5
+    finally:
+        p.stop()
+
+
 def test_reloc_record_dry_run_writes_a_native_directory(kitchen, tmp_path):
     from rgbd_reloc.runtime.cli.record import main
     src_dir = tmp_path / "walk"
