@@ -199,3 +199,15 @@ def test_matches_the_protocol_tool_on_real_frames(kitchen_splits, tmp_path):
     assert [r.split(" ", 1)[1] for r in ref_notes] == [o.split(" ", 2)[2] for o in ours]
     # JPEG source, unmodified frame: copied as the file, decoded identically
     assert cv2.imread(str(out[0].color_path)) is not None
+
+
+def test_illuminate_a_tum_sequence(tum_dir, tmp_path):
+    """Any readable layout is a source: TUM RGB-D keeps its depth files, scale and poses."""
+    src = open_frames(tum_dir)
+    out = illuminate_dir(tum_dir, tmp_path / "tum-dark", seed=0, preset="dark")
+    assert len(out) == len(src) and out.depth_scale == 5000 and out.intrinsics == src.intrinsics
+    for a, b in zip(src, out):
+        assert a.depth_path.read_bytes() == b.depth_path.read_bytes()
+        assert a.timestamp == pytest.approx(b.timestamp, abs=1e-6)
+        assert np.allclose(a.pose, b.pose, atol=1e-6)
+        assert b.color().mean() < 0.35 * a.color().mean()

@@ -61,7 +61,23 @@ def test_depth_agrees_with_poses(scene, pair):
 def test_depth_agrees_with_poses_at_640x480(scene640):
     res, share = _reprojection_residuals(scene640, "map", 5, "map", 6)
     assert share > 0.5
-    assert np.median(res) < 0.002, np.median(res)
+    assert np.median(res) < 1e-4, np.median(res)         # exact up to float32 rounding (measured 0.002 mm)
+    assert np.percentile(res, 90) < 1e-3
+
+
+def test_written_frames_agree_with_their_poses(tmp_path):
+    """The same check through the files: millimetre PNG depth and poses.txt read by open_frames."""
+    dirs = render_scene(tmp_path / "s", seed=4, conf="test", map_frames=40, query_frames=4)
+    m, q = open_frames(dirs["map"]), open_frames(dirs["query"])
+    for fi, fj in ((m[3], m[4]), (m[10], m[12]), (q[1], min(m, key=lambda f: np.linalg.norm(
+            f.pose[:3, 3] - q[1].pose[:3, 3]) + g.rotation_error_deg(f.pose, q[1].pose) / 30))):
+        di, dj = fi.depth(), fj.depth()
+        P = g.backproject_depth(di, m.intrinsics).reshape(-1, 3)[di.reshape(-1) > 0]
+        Q = g.transform(g.inv_se3(fj.pose) @ fi.pose, P)
+        Q = Q[Q[:, 2] > 0.1]
+        z, ok = g.sample_depth(dj, g.project(Q, m.intrinsics))
+        assert ok.mean() > 0.3
+        assert np.median(np.abs(z[ok] - Q[ok, 2])) < 0.005
 
 
 def test_fronto_parallel_wall_depth_is_exact(scene):

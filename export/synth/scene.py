@@ -64,8 +64,9 @@ class SceneConfig:
 CONFS = {
     # a full scene: 300 map frames, one 100-frame query walk, 640x480 PNG with sensor noise
     "default": SceneConfig(),
-    # training scenes for the global descriptors: two query walks per room
-    "train": SceneConfig(map_frames=300, query_frames=100, queries=2),
+    # training scenes for the global descriptors: two query walks per room, JPEG colour (a PNG
+    # 640x480 noisy colour frame is ~0.55 MB, a JPEG at quality 95 ~0.1 MB)
+    "train": SceneConfig(map_frames=300, query_frames=100, queries=2, color_ext=".jpg", jpeg_quality=95),
     # the embedded demo (runtime/demo/scene): small, JPEG colour, query walks close to the map
     "demo": SceneConfig(width=320, height=240, fx=262.5, fy=262.5, map_frames=40, query_frames=16,
                         query_spread=0.5, color_ext=".jpg", jpeg_quality=90, png_compression=9),
