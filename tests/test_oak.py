@@ -346,7 +346,7 @@ def test_a_stream_that_stops_pairing_ends_with_a_message_not_a_hang():
     p.start()
     try:
         t0 = time.monotonic()
-        with pytest.raises(oak.OakError, match="no synchronised colour\+depth frames for 1 s"):
+        with pytest.raises(oak.OakError, match=r"no synchronised colour\+depth frames for 1 s"):
             list(oak.iter_groups(q, lambda: False, timeout_s=1.0))
         assert time.monotonic() - t0 < 5
     finally:
