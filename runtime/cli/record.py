@@ -7,9 +7,9 @@
   reloc-record --out walk/ --poses traj.txt      attach poses: walk/poses.txt from a TUM trajectory
                                                  (your robot's SLAM/odometry), interpolated per frame
 
-Colour is written as PNG (or JPEG), depth as uint16 millimetres registered to colour, intrinsics from
-the device calibration at the output resolution, timestamps from the device (depthai's host-synchronised
-clock). Frames are written as they arrive; Ctrl-C stops cleanly after the frame being written (a second
+Colour is written as PNG (or JPEG), depth as uint16 millimetres registered to colour, intrinsics at the
+output resolution (what depthai attaches to the frame, from the device calibration), timestamps of the
+device's captures (on the Unix clock unless --clock monotonic). Frames are written as they arrive; Ctrl-C stops cleanly after the frame being written (a second
 Ctrl-C aborts at once; an interrupted frame is never listed in frames.csv).
 Needs the depthai extra: pip install 'rgbd-reloc[depthai]'.
 """
