@@ -461,8 +461,8 @@ def build_rgbd_pipeline(pipeline, conf: OakConfig, platform=None):
 
 def iter_groups(queue, stop: Callable[[], bool], timeout_s: float, poll_s: float = 0.25,
                 expected: int | None = None) -> Iterator:
-    """MessageGroups from ``queue`` until ``stop()`` or ``expected`` groups; OakError after ``timeout_s``
-    without one. Polls, so a stop request (Ctrl-C) is seen within ``poll_s``."""
+    """Messages (Sync's MessageGroups, or ImgFrames) from ``queue`` until ``stop()`` or ``expected`` of them;
+    OakError after ``timeout_s`` without one. Polls, so a stop request (Ctrl-C) is seen within ``poll_s``."""
     dai = import_depthai()
     n = 0
     last = time.monotonic()

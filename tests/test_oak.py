@@ -543,3 +543,33 @@ def test_poses_from_a_robot_trajectory_are_attached_to_a_recording(kitchen, tmp_
     # The wrong clock: no frame inside the trajectory, said clearly.
     assert main(["--out", str(rec), "--poses", str(tmp_path / "odom.txt")]) == 2
     assert main(["--out", str(rec), "--poses", str(tmp_path / "missing.txt")]) == 2
+
+
+def test_a_recorded_video_replays_through_depthai_into_the_converter(kitchen, tmp_path):
+    """depthai's own ReplayVideo node runs host-only: a video of kitchen frames comes back as NV12
+    ImgFrames, in order, and converts to the frames within the codec's loss."""
+    imgs = [kitchen[i].color() for i in range(0, 80, 8)]
+    path = tmp_path / "walk.mp4"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (640, 480))
+    assert vw.isOpened()
+    for im in imgs:
+        vw.write(im)
+    vw.release()
+    p = dai.Pipeline(createImplicitDevice=False)
+    rv = p.create(dai.node.ReplayVideo)
+    rv.setReplayVideoFile(path)
+    rv.setOutFrameType(T.NV12)
+    rv.setLoop(False)
+    q = rv.out.createOutputQueue(maxSize=len(imgs), blocking=True)
+    p.start()
+    got = []
+    try:
+        for g in oak.iter_groups(q, lambda: False, timeout_s=10.0, expected=len(imgs)):
+            assert g.getType() == T.NV12
+            got.append(oak.imgframe_to_color(g))
+    finally:
+        p.stop()
+    assert len(got) == len(imgs)
+    for k, c in enumerate(got):
+        scores = [_psnr(c, im) for im in imgs]
+        assert int(np.argmax(scores)) == k and scores[k] > 30.0
