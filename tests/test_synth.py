@@ -93,6 +93,16 @@ def test_fronto_parallel_wall_depth_is_exact(scene):
     assert out.depth.min() > 0                                  # a closed room: every pixel hits
 
 
+@pytest.mark.parametrize("seed", [0, 18])
+def test_no_spurious_near_surfaces(seed):
+    """Walks keep clear of furniture, and rectangles seen edge-on never leak near depth."""
+    sc = build_scene(seed, "test", map_frames=40, query_frames=20, queries=2)
+    for name in ("query", "query2"):
+        for T in sc.poses(name)[::2]:
+            out = sc.renderer.render(T)
+            assert out.depth.min() > 0.3, (name, out.depth.min())
+
+
 def test_poses_are_rigid_and_inside_the_room(scene):
     (x0, y0, z0), (x1, y1, z1) = scene.renderer.scene.bounds
     for name in ("map", "query"):

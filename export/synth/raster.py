@@ -127,6 +127,9 @@ class Renderer:
             c = (n_c[2] - n_c[0] * cx / fx - n_c[1] * cy / fy) / d
             iz = (np.float32(a) * self._ucol[x0:x1])[None, :] + \
                  (np.float32(b) * self._vrow[y0:y1] + np.float32(c))[:, None]
+            # 1/z is affine over the polygon, so its extremes are at the vertices; clamping keeps
+            # pixels that rasterisation rounds in (polygons seen nearly edge-on) from extrapolating
+            iz = np.clip(iz, np.float32(1.0 / P[:, 2].max()), np.float32(1.0 / P[:, 2].min()))
             zb = invz[y0:y1, x0:x1]
             upd = cv2.bitwise_and(cv2.compare(iz, zb, cv2.CMP_GT), mask)
             cv2.copyTo(iz, upd, zb)
