@@ -53,7 +53,6 @@ class Renderer:
         self.scene = scene
         self.intr = intrinsics
         self.K = intrinsics.K
-        self.Kinv = np.linalg.inv(self.K)
         rects = scene.rects
         self.origin = np.array([r.origin for r in rects], np.float64)
         self.u = np.array([r.u for r in rects], np.float64)          # unit vectors along texture columns
