@@ -158,6 +158,10 @@ def test_illuminate_dir_errors(tmp_path):
     illuminate_dir(src, tmp_path / "d")
     with pytest.raises(FileExistsError):
         illuminate_dir(src, tmp_path / "d")
+    bad = src / "color" / "000001.png"
+    bad.write_bytes(b"not a png")
+    with pytest.raises(FrameFormatError, match=r"000001\.png: cannot decode"):
+        illuminate_dir(src, tmp_path / "e")
 
 
 def test_cli_illuminate(tmp_path, capsys):
