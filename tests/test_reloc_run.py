@@ -111,3 +111,12 @@ def test_demo_runs_with_no_other_input(tmp_path, capsys, monkeypatch):
     assert "| run |" in out
     m = json.loads((tmp_path / "demo" / "summary.json").read_text())["metrics"]
     assert m["success_5cm_5deg"] >= 0.9 and m["precision_5cm_5deg"] >= 0.95
+
+
+def test_live_replay_dispatches_to_run_live(split, tmp_path):
+    mapdir, query, root = split
+    out = tmp_path / "live"
+    assert run_main(["--live", "--map", str(mapdir), "--replay", str(query), "--limit", "2", "--out", str(out),
+                     "--cache-dir", str(root / "cache")]) == 0
+    res = [json.loads(line) for line in _lines(out / "results.jsonl")]
+    assert len(res) == 2 and all(r["ok"] for r in res)

@@ -237,6 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--demo", action="store_true", help="run the embedded demo scene (no other input needed)")
     ap.add_argument("--live", action="store_true", help="localize an OAK camera's frames live (needs depthai)")
     ap.add_argument("--record", type=Path, default=None, help="with --live: also record the frames here")
+    ap.add_argument("--replay", type=Path, default=None,
+                    help="with --live: play this frame directory as if it were the camera (no device needed)")
     return ap
 
 
@@ -263,8 +265,10 @@ def main(argv=None) -> int:
                 ap.error("--live needs --map")
             from ..live import run_live
             alpha = a.alpha if a.alpha == "auto" else float(a.alpha)
-            return int(run_live(a.map, out_dir=a.out, record_dir=a.record, features=a.features, alpha=alpha,
-                                topk=a.topk, threads=a.threads) or 0)
+            mpath = resolve_map(a.map, a.features, a.global_desc, Path(a.cache_dir or default_cache_dir()),
+                                threads=a.threads, log=log)
+            return int(run_live(mpath, out_dir=a.out, record_dir=a.record, replay=a.replay, max_frames=a.limit,
+                                features=a.features, alpha=alpha, topk=a.topk, threads=a.threads) or 0)
         if a.demo:
             from ..demo import demo_dir
             root = Path(demo_dir())
