@@ -45,7 +45,8 @@ def cmd_convert(a) -> int:
 
 def cmd_illuminate(a) -> int:
     from ..illumination import illuminate_dir
-    out = illuminate_dir(a.src, a.dst, seed=a.seed, preset=a.preset)
+    out = illuminate_dir(a.src, a.dst, seed=a.seed, preset=a.preset,
+                         progress=lambda it: progress(it, desc="illuminate"))
     print(f"wrote {len(out)} frames to {out.root} (preset {a.preset}, seed {a.seed})")
     return 0
 
