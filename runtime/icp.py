@@ -39,11 +39,11 @@ class IcpConfig:
     huber: float = 0.02                  # metres
     inlier_distance: float = 0.03        # fitness: a point within this of a keyframe surface
     seed: int = 0
-    # gate (calibrated on the map frames, docs/pose.md)
-    min_fitness: float = 0.55            # share of query points on a keyframe surface
+    # gate (calibrated on the map frames with scripts/pose_dev/calibrate_gate.py, docs/pose.md)
+    min_fitness: float = 0.50            # share of query points on a keyframe surface
     max_rmse: float = 0.015              # metres, of those points (point-to-plane)
-    max_violation: float = 0.06          # share of visible query points in a keyframe's free space
-    min_constraint: float = 0.02         # smallest eigenvalue of the normalised translation Hessian
+    max_violation: float = 0.04          # share of visible query points in a keyframe's free space
+    min_constraint: float = 0.03         # smallest eigenvalue of the normalised translation Hessian
     min_feature_inliers_as_seed: int = 6 # a rejected feature pose with this many inliers is also tried
     refine_levels: int = 2               # refine_pose runs the last this many levels
     max_refine_shift: float = 0.15       # metres: a refinement that moves the pose further is refused

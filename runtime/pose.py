@@ -58,9 +58,10 @@ class PoseConfig:
     ratio: float = 0.9                   # Lowe ratio for float descriptors
     ratio_binary: float = 0.9            # ... for binary (Hamming) descriptors
     # 3D-3D
-    threshold: float = 0.05              # RANSAC-Kabsch inlier threshold (metres)
+    threshold: float = 0.03              # RANSAC-Kabsch inlier threshold (metres)
     ransac_confidence: float = 0.9999
     max_iterations: int = 2000
+    refit_rounds: int = 2                # least-squares refits on the inliers after RANSAC
     seed: int = 0
     min_depth_points: int = 12           # fewer lifted query keypoints -> PnP
     # 2D-3D fallback
@@ -68,19 +69,21 @@ class PoseConfig:
     pnp_iterations: int = 1000
     # refinement: "" | "pnp" | "icp" | "pnp+icp"
     refine: str = "icp"
-    # gate (calibrated on map frames, docs/pose.md)
+    # gate (calibrated on map frames with scripts/pose_dev/calibrate_gate.py, docs/pose.md)
     min_correspondences: int = 8
     min_inliers: int = 12                # unique query keypoints among the inliers
-    min_inlier_ratio: float = 0.10       # inliers / pooled correspondences
-    min_spread: float = 0.10             # metres: 2nd principal std of the inlier 3D points
-    max_rmse: float = 0.035              # metres (kabsch) ; pnp_max_rmse_px for PnP
-    pnp_min_inliers: int = 20
-    pnp_max_rmse_px: float = 4.0
+    min_inlier_ratio: float = 0.08       # inliers / matched query keypoints
+    min_spread: float = 0.08             # metres: 2nd principal std of the inlier 3D points
+    max_rmse: float = 0.025              # metres, of the 3D inliers
+    pnp_min_inliers: int = 60
+    pnp_min_inlier_ratio: float = 0.3
+    pnp_min_spread: float = 0.2
+    pnp_max_rmse_px: float = 3.0
     max_keyframe_distance: float = 1.5   # metres from the nearest supporting keyframe
     max_keyframe_angle: float = 60.0     # degrees from the nearest supporting keyframe
     depth_check: bool = True             # also test the query depth against the keyframes' depth
-    min_depth_fitness: float = 0.0       # share of query depth points on a keyframe surface
-    max_depth_violation: float = 1.0     # share of query depth points in a keyframe's free space
+    min_depth_fitness: float = 0.35      # share of query depth points on a keyframe surface
+    max_depth_violation: float = 0.08    # share of query depth points in a keyframe's free space
     icp: IcpConfig = field(default_factory=IcpConfig)
 
 
@@ -160,7 +163,7 @@ def confidence_from_evidence(inliers: int, inlier_ratio: float, spread: float, c
 
 def _solve_kabsch(P, Q, conf: PoseConfig):
     res = ransac_kabsch(P, Q, threshold=conf.threshold, confidence=conf.ransac_confidence,
-                        max_iterations=conf.max_iterations, seed=conf.seed)
+                        max_iterations=conf.max_iterations, seed=conf.seed, refit_rounds=conf.refit_rounds)
     if res is None:
         return None, None, float("nan")
     return res.T, res.inliers, res.rmse
@@ -296,7 +299,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if "pnp" in conf.refine and inl.sum() >= 6:
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
     refined = {}
-    if "icp" in conf.refine and _icp_possible(query_depth, cands):
+    if "icp" in conf.refine and method == "kabsch" and _icp_possible(query_depth, cands):
         r = refine_pose(query_depth, intr, cands, T, conf.icp)
         if r is not None:
             shift = float(np.linalg.norm(r[:3, 3] - T[:3, 3]))
@@ -327,7 +330,7 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: 
     confidence = confidence_from_evidence(uniq, ratio, spread, conf)
     details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf}
     dev = None
-    if conf.depth_check and _icp_possible(query_depth, cands):
+    if conf.depth_check and method == "kabsch" and _icp_possible(query_depth, cands):
         t0 = time.perf_counter()
         dev = depth_evidence(query_depth, intr, cands, T, conf.icp)
         base["timings"]["depth_check"] = (time.perf_counter() - t0) * 1e3
@@ -337,13 +340,16 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: 
     est = PoseEstimate(False, None, confidence=confidence, inliers=uniq, method=method, T_attempt=T,
                        inlier_ratio=ratio, rmse=rmse, spread=spread, support=support,
                        details=details, **base)
-    min_inl = conf.min_inliers if method == "kabsch" else conf.pnp_min_inliers
+    kab = method == "kabsch"
+    min_inl = conf.min_inliers if kab else conf.pnp_min_inliers
+    min_ratio = conf.min_inlier_ratio if kab else conf.pnp_min_inlier_ratio
+    min_spread = conf.min_spread if kab else conf.pnp_min_spread
     if uniq < min_inl:
         est.reason = f"low inliers ({uniq} < {min_inl})"
-    elif ratio < conf.min_inlier_ratio:
-        est.reason = f"low inlier ratio ({ratio:.2f} < {conf.min_inlier_ratio:.2f})"
-    elif spread < conf.min_spread:
-        est.reason = f"inliers too concentrated ({spread:.3f} m < {conf.min_spread:.3f} m)"
+    elif ratio < min_ratio:
+        est.reason = f"low inlier ratio ({ratio:.2f} < {min_ratio:.2f})"
+    elif spread < min_spread:
+        est.reason = f"inliers too concentrated ({spread:.3f} m < {min_spread:.3f} m)"
     elif method == "kabsch" and not rmse <= conf.max_rmse:
         est.reason = f"high residual ({rmse * 100:.1f} cm > {conf.max_rmse * 100:.1f} cm)"
     elif method == "pnp" and not rmse <= conf.pnp_max_rmse_px:

@@ -95,9 +95,14 @@ def test_pnp_fallback_without_query_depth(setup):
     q = setup["query"]
     est = estimate_pose(setup["feats"], None, q.intrinsics, setup["near"], PoseConfig())
     assert est.method == "pnp"
-    assert est.ok, est.reason
-    te, re = _err(est.T_wc, q.pose)
+    te, re = _err(est.T_attempt, q.pose)
     assert te < 0.08 and re < 3.0
+    # the PnP gate's reprojection bound (3 px, calibrated with XFeat) passes SIFT here; ORB's
+    # coarser keypoints (3.6 px) are refused, with the reason
+    if setup["name"] == "sift":
+        assert est.ok, est.reason
+    else:
+        assert est.ok or est.reason.startswith("high reprojection error")
 
 
 def test_pnp_fallback_when_query_depth_is_too_sparse(setup):
@@ -106,7 +111,9 @@ def test_pnp_fallback_when_query_depth_is_too_sparse(setup):
     sparse[:8] = setup["depth"][:8]          # a strip of depth at the top only
     est = estimate_pose(setup["feats"], sparse, q.intrinsics, setup["near"], PoseConfig(method="features"))
     assert est.method == "pnp"
-    assert est.ok, est.reason
+    te, re = _err(est.T_attempt, q.pose)
+    assert te < 0.08 and re < 3.0
+    assert est.ok or (setup["name"] == "orb" and est.reason.startswith("high reprojection error"))
 
 
 def test_no_features_no_depth_gives_a_reason(setup):

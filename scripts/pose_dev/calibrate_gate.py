@@ -35,7 +35,8 @@ from rgbd_reloc.runtime.illumination import dark_modify  # noqa: E402
 from rgbd_reloc.runtime.pose import PoseConfig, estimate_pose, with_overrides  # noqa: E402
 
 OPEN_GATE = dict(min_correspondences=4, min_inliers=3, min_inlier_ratio=0.0, min_spread=0.0, max_rmse=1.0,
-                 pnp_min_inliers=4, pnp_max_rmse_px=100.0, max_keyframe_distance=1e9, max_keyframe_angle=360.0,
+                 pnp_min_inliers=4, pnp_min_inlier_ratio=0.0, pnp_min_spread=0.0, pnp_max_rmse_px=100.0,
+                 min_depth_fitness=0.0, max_depth_violation=1.0, max_keyframe_distance=1e9, max_keyframe_angle=360.0,
                  icp=dict(min_fitness=0.0, max_rmse=1.0, max_violation=1.0, min_constraint=0.0))
 
 
@@ -104,7 +105,8 @@ def collect(a):
 
 GRIDS = {
     "kabsch": dict(inliers=[6, 8, 10, 12, 15, 20, 25, 30, 40], ratio=[0.0, 0.05, 0.1, 0.15, 0.2, 0.25],
-                   spread=[0.0, 0.05, 0.1, 0.15, 0.2], rmse=[0.015, 0.018, 0.02, 0.022, 0.025, 1.0]),
+                   spread=[0.0, 0.05, 0.1, 0.15, 0.2], rmse=[0.018, 0.02, 0.022, 0.025, 1.0],
+                   depth_fitness=[0.0, 0.3, 0.4, 0.5, 0.6], depth_violation=[0.02, 0.03, 0.05, 0.1, 1.0]),
     "pnp": dict(inliers=[10, 15, 20, 30, 40, 60], ratio=[0.0, 0.1, 0.2, 0.3],
                 spread=[0.0, 0.1, 0.2], rmse=[2.0, 3.0, 4.0, 100.0]),
     "icp": dict(fitness=[0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85], rmse=[0.006, 0.007, 0.008, 0.009, 0.01, 1.0],
@@ -127,14 +129,16 @@ def fit(a):
                      "constraint": np.array([r["details"].get("constraint", 0) for r in rs])}
         else:
             feats = {"inliers": np.array([r["inliers"] for r in rs]), "ratio": np.array([r["ratio"] for r in rs]),
-                     "spread": np.array([r["spread"] for r in rs]), "rmse": np.array([r["rmse"] for r in rs])}
+                     "spread": np.array([r["spread"] for r in rs]), "rmse": np.array([r["rmse"] for r in rs]),
+                     "depth_fitness": np.array([r["details"].get("depth_fitness", 1.0) for r in rs]),
+                     "depth_violation": np.array([r["details"].get("depth_violation", 0.0) for r in rs])}
         best = None
         keys = list(grid)
         for vals in itertools.product(*(grid[k] for k in keys)):
             th = dict(zip(keys, vals))
             ok = np.ones(len(rs), bool)
             for k2, v in th.items():
-                if k2 in ("rmse", "violation"):
+                if k2 in ("rmse", "violation", "depth_violation"):
                     ok &= feats[k2] <= v
                 else:
                     ok &= feats[k2] >= v
@@ -142,10 +146,13 @@ def fit(a):
             if n_ok == 0:
                 continue
             prec = float((ok & good).sum() / n_ok)
-            # Laplace-smoothed precision guards against thresholds that pass a handful of lucky cases
-            prec_s = float(((ok & good).sum()) / (n_ok + 1))
-            if prec_s >= a.precision and (best is None or (ok & good).sum() > best[0]):
-                best = (int((ok & good).sum()), th, prec, n_ok)
+            kept = int((ok & good).sum())
+            # among thresholds keeping the most good poses at the precision, prefer the strictest
+            # (the largest margin for frames unlike the calibration set)
+            strict = sum(grid[k2].index(v) / max(len(grid[k2]) - 1, 1) *
+                         (-1 if k2 in ("rmse", "violation", "depth_violation") else 1) for k2, v in th.items())
+            if prec >= a.precision and (best is None or (kept, strict) > (best[0], best[4])):
+                best = (kept, th, prec, n_ok, strict)
         n_near = sum(1 for r in rs if r["kind"] == "near")
         n_good = int(good.sum())
         print(f"{method}: {len(rs)} attempts ({n_near} near-place), {n_good} within 5 cm / 5 deg")

@@ -111,11 +111,15 @@ def main(argv=None):
     ap.add_argument("--topk", type=int, default=5)
     ap.add_argument("--set", nargs="*", help="PoseConfig overrides key=json (icp.key for IcpConfig)")
     ap.add_argument("--drop-depth", action="store_true", help="remove query depth (PnP)")
+    ap.add_argument("--no-gate", action="store_true", help="report every attempt (the gate's thresholds opened)")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
     root = Path("/tmp/splits") / a.protocol
     views = build_views(root / "map", a.features, a.max_features)
     conf = with_overrides(PoseConfig(topk=a.topk), **parse_set(a.set))
+    if a.no_gate:
+        from calibrate_gate import OPEN_GATE
+        conf = with_overrides(conf, **OPEN_GATE)
     ext = make_extractor(a.features, a.max_features)
     q = open_frames(root / "query")
     rows = []
