@@ -613,11 +613,42 @@ def replay_frames(source, color_type: str = "BGR888i", fps: float | None = None,
         if node.error is not None:
             raise OakError(f"{src.root}: replay failed: {node.error}") from node.error
     finally:
-        # Stop the sender first and drain what it has queued, so that no thread is blocked in send()
-        # while pipeline.stop() waits for it (that would deadlock on the GIL).
-        node.cancelled = True
-        deadline = time.monotonic() + 5.0
-        while not node.done.is_set() and time.monotonic() < deadline:
-            if queue.tryGet() is None:
-                time.sleep(0.005)
-        pipeline.stop()
+        _shut_down(pipeline, node, queue)
+
+
+def _shut_down(pipeline, node, queue, timeout_s: float = 5.0) -> None:
+    """Stop a replay pipeline without leaving a thread blocked in send().
+
+    depthai joins the pipeline's threads when the pipeline is destroyed, holding the GIL; a thread that
+    is still blocked on a full queue then never ends (seen here when leaving a replay early). So: stop
+    the sender, drain until it has returned and Sync has nothing left to push, stop the pipeline, and
+    drain once more while its threads wind down.
+    """
+    dai = import_depthai()
+    node.cancelled = True
+
+    def drain() -> bool:
+        try:
+            return queue.tryGet() is not None
+        except dai.MessageQueue.QueueException:  # closed by stop()
+            return False
+
+    deadline = time.monotonic() + timeout_s
+    quiet_since = None
+    while time.monotonic() < deadline:
+        if drain():
+            quiet_since = None
+            continue
+        if node.done.is_set():
+            quiet_since = quiet_since or time.monotonic()
+            if time.monotonic() - quiet_since > 0.2:
+                break
+        time.sleep(0.005)
+    pipeline.stop()
+    deadline = time.monotonic() + timeout_s
+    while pipeline.isRunning() and time.monotonic() < deadline:
+        drain()
+        time.sleep(0.01)
+    for _ in range(20):
+        drain()
+        time.sleep(0.005)

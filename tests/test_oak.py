@@ -316,12 +316,35 @@ def test_host_pipeline_replays_frames_through_sync_unchanged(kitchen):
     # NV12, as an OAK-D sends colour: the same frames within chroma subsampling.
     nv = list(oak.replay_frames(src, color_type="NV12"))
     assert all(_psnr(g.color, fr.color()) > 30 for fr, g in zip(src, nv))
-    # Leaving early stops the pipeline without hanging.
-    t0 = time.monotonic()
-    it = oak.replay_frames(kitchen, color_type="NV12")
-    next(it)
+
+
+LEAVE_EARLY = """
+import gc, sys, time
+from rgbd_reloc.runtime import oak
+from rgbd_reloc.runtime.frames import open_frames
+src = open_frames(sys.argv[1])
+cases = [(6, 0.3, "NV12"), (0, 0.3, "BGR888i"), (3, 0.3, "NV12"), (2, 0.05, "BGR888i"), (2, 0.05, "NV12"),
+         (4, 0.3, "NV12"), (0, 0.0, "NV12")]
+for stop_at, delay, ftype in cases:
+    it = oak.replay_frames(src, color_type=ftype)
+    for i, fr in enumerate(it):
+        time.sleep(delay)          # a consumer slower than the replay: every queue is full
+        if i == stop_at:
+            break
     it.close()
-    assert time.monotonic() - t0 < 10
+    del it
+    gc.collect()
+print("closed all")
+"""
+
+
+def test_leaving_a_replay_early_never_hangs(kitchen):
+    # Without draining the queues before and after pipeline.stop(), depthai's pipeline destructor can join
+    # a thread blocked on a full queue and never return. It is a race: it hung reloc-run --live --replay
+    # --limit 3 and a 12-case loop like this one here, and not every run; this runs the exit path 7 times.
+    p = subprocess.run([sys.executable, "-c", LEAVE_EARLY, str(kitchen.root)], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0 and "closed all" in p.stdout, p.stderr[-2000:]
 
 
 def test_a_stream_that_stops_pairing_ends_with_a_message_not_a_hang():
