@@ -399,11 +399,18 @@ def test_reloc_record_dry_run_writes_a_native_directory(kitchen, tmp_path):
     assert main(["--out", str(out), "--replay", str(src_dir), "--max-frames", "1"]) == 2
 
 
-def test_live_loop_localizes_replayed_frames(kitchen, tmp_path):
-    from rgbd_reloc.runtime.live import run_live
+@pytest.fixture(scope="module")
+def small_map(kitchen, tmp_path_factory) -> Path:
+    """A real map of 20 kitchen keyframes (SIFT, thumbnails): about 10 s to build here."""
     from rgbd_reloc.runtime.mapfile import build_map
-    mp = tmp_path / "k.map"
+    mp = tmp_path_factory.mktemp("oakmap") / "k.map"
     build_map(_subset(kitchen, range(0, 100, 5)), mp, features="sift", max_features=1000, calib_frames=5)
+    return mp
+
+
+def test_live_loop_localizes_replayed_frames(kitchen, small_map, tmp_path):
+    from rgbd_reloc.runtime.live import run_live
+    mp = small_map
     queries = _subset(kitchen, range(2, 100, 24))
     qdir = tmp_path / "q"
     with FrameWriter(qdir, queries.intrinsics) as w:
@@ -439,7 +446,7 @@ def _run(args, timeout=60):
 
 
 @pytest.mark.skipif(not NO_DEVICE, reason="an OAK device is attached; these tests check the no-device path")
-def test_no_device_fails_fast_with_one_clear_message(tmp_path):
+def test_no_device_fails_fast_with_one_clear_message(tmp_path, small_map):
     t0 = time.monotonic()
     with pytest.raises(oak.OakError, match="no OAK device found"):
         oak.require_device(timeout=2)
@@ -450,10 +457,11 @@ def test_no_device_fails_fast_with_one_clear_message(tmp_path):
     assert "reloc-record: error: no OAK device found" in p.stderr
     assert dt < 10.0                                          # a hang guard; the time is measured in docs/oak.md
     assert not out.exists()                                   # nothing created
-    p, dt = _run([str(BIN / "reloc-run"), "--live", "--map", str(tmp_path / "no.map")])
+    p, dt = _run([str(BIN / "reloc-run"), "--live", "--map", str(small_map), "--out", str(tmp_path / "live")])
     assert p.returncode == 2, p.stderr
     assert "no OAK device found" in p.stderr and "Traceback" not in p.stderr
     assert dt < 10.0
+    assert not (tmp_path / "live").exists()
 
 
 @pytest.mark.skipif(not NO_DEVICE, reason="an OAK device is attached; these tests check the no-device path")
