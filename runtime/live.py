@@ -62,7 +62,7 @@ def run_live(map_path, out_dir=None, record_dir=None, *, conf: OakConfig | None 
     camera configuration (default 640x480 at 15 fps), ``replay`` a frame directory to use instead of a
     camera, ``max_frames`` a frame budget (default: until Ctrl-C).
     """
-    from .cli.record import StopFlag, open_stream
+    from .cli.record import StopFlag, check_out_dir, open_stream
     from .frames import FrameWriter
     out = out or sys.stdout
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
@@ -74,6 +74,8 @@ def run_live(map_path, out_dir=None, record_dir=None, *, conf: OakConfig | None 
         stopped = (lambda: flag() or stop()) if stop is not None else flag
         try:
             conf.check()
+            if record_dir is not None:
+                check_out_dir(record_dir)
             stream, info = open_stream(conf, stopped, device_id, timeout, replay, replay_fps)  # device first
             loc = _open_map(map_path, localizer_kwargs, log)
             res_f = poses_f = writer = None
@@ -121,7 +123,7 @@ def run_live(map_path, out_dir=None, record_dir=None, *, conf: OakConfig | None 
                 for f in (res_f, poses_f, writer):
                     if f is not None:
                         f.close()
-        except OakError as e:
+        except (OakError, FileExistsError) as e:
             print(f"reloc-run --live: error: {e}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:

@@ -376,7 +376,7 @@ def test_a_stream_that_stops_pairing_ends_with_a_message_not_a_hang():
         p.stop()
 
 
-def test_reloc_record_dry_run_writes_a_native_directory(kitchen, tmp_path):
+def test_reloc_record_dry_run_writes_a_native_directory(kitchen, tmp_path, capsys):
     from rgbd_reloc.runtime.cli.record import main
     src_dir = tmp_path / "walk"
     src = _subset(kitchen, [0, 1, 2, 3, 4])
@@ -395,8 +395,11 @@ def test_reloc_record_dry_run_writes_a_native_directory(kitchen, tmp_path):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["recording"]["source"] == "replay" and meta["recording"]["intrinsics_source"] == "frame"
     assert not list(out.rglob(".*tmp*"))                      # nothing half-written
-    # The directory holds frames now: a second recording there is refused, with the folder named.
-    assert main(["--out", str(out), "--replay", str(src_dir), "--max-frames", "1"]) == 2
+    # The directory holds frames now: a second recording there is refused, with the folder named,
+    # before any camera is looked for.
+    assert main(["--out", str(out), "--max-frames", "1"]) == 2
+    assert f"{out}: already holds frames" in capsys.readouterr().err
+    assert len(open_frames(out)) == 3
 
 
 @pytest.fixture(scope="module")

@@ -71,7 +71,8 @@ def _unix_minus_dai_clock(dai) -> float:
 
 def open_stream(conf: OakConfig, stop, device_id: str | None = None, timeout: float = 2.0, replay=None,
                 replay_fps: float | None = None):
-    """(context manager, frame iterator factory, description dict) for a device or a replayed directory.
+    """(stream, description dict) for a device or a replayed directory; ``with stream:`` runs it and
+    ``stream.frames(stop)`` yields ``RgbdFrame``s.
 
     Without ``replay`` the device is looked for first (``require_device``), so that a missing camera is
     reported within ``timeout`` seconds, before anything is created on disk or loaded.
@@ -100,6 +101,13 @@ def open_stream(conf: OakConfig, stop, device_id: str | None = None, timeout: fl
     return cam, info
 
 
+def check_out_dir(out_dir, append: bool = False) -> None:
+    """Refuse, before any camera is opened, a folder that already holds recorded frames (unless appending)."""
+    csv_path = Path(out_dir) / "frames.csv"
+    if not append and csv_path.is_file() and len(csv_path.read_text().splitlines()) > 1:
+        raise FileExistsError(f"{out_dir}: already holds frames (use --append or another folder)")
+
+
 def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None, color_ext: str = ".png",
            device_id: str | None = None, timeout: float = 2.0, replay=None, replay_fps: float | None = None,
            append: bool = False, clock: str = "unix") -> Path:
@@ -116,6 +124,7 @@ def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None
     if clock not in ("unix", "monotonic"):
         raise OakError(f"--clock must be unix or monotonic, got {clock!r}")
     conf.check()
+    check_out_dir(out_dir, append)
     writer = None
     dropped, last_seq = 0, None
     t0 = time.monotonic()
