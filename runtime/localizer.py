@@ -266,7 +266,8 @@ class Localizer:
         tm["global_depth"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         stats = query_stats(color_bgr, depth_m)
-        a = self.query_alpha(stats)
+        # Without depth the depth branch holds nothing: retrieval is by colour alone, whatever alpha says.
+        a = 1.0 if depth_m is None else self.query_alpha(stats)
         if self.diversity is None:
             dist, idx = self.index.search(f_rgb, f_dep, a, self.topk)
         else:
