@@ -90,6 +90,7 @@ def test_no_depth_falls_back_and_empty_depth_is_not_a_crash(kitchen, localizer):
     q = src[QUERY_IDX[5]]
     r = localizer.localize(q.color(), None, q.intrinsics)           # PnP on 2D-3D matches
     assert r.ok and r.method == "pnp" and _ok(r, q.pose, 0.10, 5.0), (r.status, r.reason)
+    assert r.alpha == 1.0                                          # retrieval by colour alone
     r0 = localizer.localize(q.color(), np.zeros_like(q.depth()), q.intrinsics)
     assert r0.status in ("ok", "not_localized")
 
