@@ -24,7 +24,7 @@ import numpy as np
 
 from ..frames import FrameFormatError, open_frames
 from ..geometry import tum_line
-from ..localizer import BACKENDS, GLOBAL_KINDS, Localizer, default_features, default_global
+from ..localizer import BACKENDS, DIVERSITY, GLOBAL_KINDS, Localizer, default_features, default_global
 from ..mapfile import MapFormatError, MapMismatchError, build_map, read_header
 from ..metrics import evaluate, format_table
 from ..pose import PoseConfig
@@ -102,7 +102,7 @@ def _read_results(path: Path) -> list[dict]:
 def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="0.5", topk: int = 5,
                 threads: int | None = None, viz_dir=None, limit: int | None = None,
                 global_desc: str | None = None, cache_dir=None, refine: str | None = None,
-                tum_camera: str | None = None, log=print) -> dict:
+                tum_camera: str | None = None, diversity=DIVERSITY, log=print) -> dict:
     """Localize every query frame, writing results as they come; returns the summary (with metrics if GT)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -112,11 +112,13 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
     a = alpha if alpha == "auto" else float(alpha)
     t_load = time.perf_counter()
     conf = PoseConfig() if refine is None else PoseConfig(refine=refine)
-    loc = Localizer.from_map(mpath, features=features, alpha=a, topk=topk, threads=threads, pose_config=conf)
+    loc = Localizer.from_map(mpath, features=features, alpha=a, topk=topk, threads=threads, pose_config=conf,
+                             diversity=diversity)
     load_ms = (time.perf_counter() - t_load) * 1e3
     settings = {"format": RUN_FORMAT, "queries": str(Path(queries).resolve()), "map": str(Path(mpath).resolve()),
                 "features": loc.map.header["features"]["backend"], "global": loc.map.header["global"]["type"],
-                "alpha": a, "topk": int(topk), "refine": conf.refine}
+                "alpha": a, "topk": int(topk), "refine": conf.refine,
+                "diversity": None if diversity is None else [float(x) for x in diversity]}
     run_json = out / "run.json"
     if run_json.is_file():
         old = json.loads(run_json.read_text())
@@ -227,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--topk", type=int, default=5, help="keyframes retrieved per query (default 5)")
     ap.add_argument("--refine", choices=["none", "pnp", "icp", "pnp+icp"], default=None,
                     help="pose refinement after RANSAC (default: the pose stage's, PoseConfig.refine)")
+    ap.add_argument("--diversity", default=",".join(f"{x:g}" for x in DIVERSITY), metavar="METRES,DEGREES|none",
+                    help="pass over retrieved keyframes this close to a better-ranked one (default %(default)s; "
+                         "none: plain top-k)")
     ap.add_argument("--tum-camera", choices=["fr1", "fr2", "fr3"], default=None,
                     help="TUM queries without intrinsics.json: the published freiburg camera")
     ap.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
@@ -240,6 +245,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--replay", type=Path, default=None,
                     help="with --live: play this frame directory as if it were the camera (no device needed)")
     return ap
+
+
+def _parse_diversity(text: str):
+    if text.strip().lower() == "none":
+        return None
+    try:
+        m, d = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--diversity must be METRES,DEGREES or none, got {text!r}") from None
+    return (m, d)
 
 
 def _check_alpha(text: str):
@@ -282,7 +297,7 @@ def main(argv=None) -> int:
         s = run_queries(queries, map_arg, out, features=a.features, alpha=a.alpha, topk=a.topk, threads=a.threads,
                         viz_dir=a.viz, limit=a.limit, global_desc=a.global_desc, cache_dir=a.cache_dir,
                         refine=None if a.refine is None else ("" if a.refine == "none" else a.refine),
-                        tum_camera=a.tum_camera, log=log)
+                        tum_camera=a.tum_camera, diversity=_parse_diversity(a.diversity), log=log)
     except (FrameFormatError, MapFormatError, MapMismatchError, ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"reloc-run: error: {e}", file=sys.stderr)
         return 2
