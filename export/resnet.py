@@ -70,10 +70,22 @@ class ResNet18(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        for i in range(1, self.last_stage + 1):
+        return self.stages(x, 0, self.last_stage)
+
+    def stages(self, x: torch.Tensor, first: int, last: int) -> torch.Tensor:
+        """Run stages first..last inclusive, where stage 0 is the stem (conv1, bn1, relu,
+        maxpool) and stage i the layer i: ``stages(x, 0, 2)`` is the map after layer2 and
+        ``stages(f, 3, 3)`` continues it through layer3."""
+        if first == 0:
+            x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        for i in range(max(first, 1), last + 1):
             x = getattr(self, f"layer{i}")(x)
         return x
+
+    def stage_modules(self, upto: int) -> list[nn.Module]:
+        """The modules of stages 0..upto (0 = stem)."""
+        mods: list[nn.Module] = [self.conv1, self.bn1]
+        return mods + [getattr(self, f"layer{i}") for i in range(1, upto + 1)]
 
 
 def to_single_channel(state_dict: dict) -> dict:

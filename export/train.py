@@ -39,38 +39,79 @@ from .netvlad import kmeans
 SEED_RECIPE = {"margin": 0.7, "negatives": 10, "lr": 1e-4, "batch": 32, "epochs": 10}
 
 
-def load_inputs(frames_dir, conf: dict, max_frames: int | None = None, stride: int = 1):
-    """Network inputs (N, C, H, W) float32 via the runtime's preprocessing, and poses (N, 4, 4)."""
-    src = open_frames(frames_dir)
-    if not src.has_poses:
-        raise ValueError(f"{frames_dir}: training needs poses (poses.txt or per-frame pose files)")
+def scene_key(frames_dir) -> str:
+    """Frames of one place share a world frame: a synthetic scene's walks (a folder beside a
+    ``scene.json``) group by the scene, any other folder is its own place."""
+    p = Path(frames_dir).resolve()
+    return str(p.parent if (p.parent / "scene.json").is_file() else p)
+
+
+def load_inputs(frames_dirs, conf: dict, max_frames: int | None = None, stride: int = 1):
+    """Network inputs (N, C, H, W) float32 via the runtime's preprocessing, poses (N, 4, 4) and the
+    place index of each frame (N,), from one frame folder or a list of them."""
+    dirs = [frames_dirs] if isinstance(frames_dirs, (str, Path)) else list(frames_dirs)
     meta = model_metadata(conf)
-    idx = list(range(0, len(src), stride))[: max_frames or None]
-    xs, poses = [], []
-    for i in progress(idx, desc="load frames", total=len(idx)):
-        f = src[i]
-        if f.pose is None or not np.all(np.isfinite(f.pose)):
-            continue
-        img = f.depth() if conf["modality"] == "depth" else f.color()
-        xs.append(prepare(img, meta)[0][0])
-        poses.append(f.pose)
+    xs, poses, place = [], [], []
+    keys: dict[str, int] = {}
+    for d in dirs:
+        src = open_frames(d)
+        if not src.has_poses:
+            raise ValueError(f"{d}: training needs poses (poses.txt or per-frame pose files)")
+        pid = keys.setdefault(scene_key(d), len(keys))
+        idx = list(range(0, len(src), stride))[: max_frames or None]
+        for i in progress(idx, desc=f"load {Path(d).name}", total=len(idx)):
+            f = src[i]
+            if f.pose is None or not np.all(np.isfinite(f.pose)):
+                continue
+            img = f.depth() if conf["modality"] == "depth" else f.color()
+            xs.append(prepare(img, meta)[0][0])
+            poses.append(f.pose)
+            place.append(pid)
     if len(xs) < 12:
-        raise ValueError(f"{frames_dir}: {len(xs)} frames with poses; training needs at least 12")
-    return torch.from_numpy(np.stack(xs)), np.stack(poses)
+        raise ValueError(f"{', '.join(map(str, dirs))}: {len(xs)} frames with poses; training needs at least 12")
+    return torch.from_numpy(np.stack(xs)), np.stack(poses), np.asarray(place)
+
+
+def mine_places(poses: np.ndarray, place: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Positive/negative masks over all frames: the rule of ``mining.py`` within each place (its
+    own extent), and every pair from two different places a negative."""
+    n = len(poses)
+    pos = np.zeros((n, n), bool)
+    neg = place[:, None] != place[None, :]
+    thrs = []
+    for p in np.unique(place):
+        i = np.nonzero(place == p)[0]
+        thr = mining_thresholds(poses[i])
+        pp, nn = mine_pairs(poses[i], thr)
+        pos[np.ix_(i, i)] = pp
+        neg[np.ix_(i, i)] = nn
+        thrs.append(thr)
+    return pos, neg, thrs
 
 
 @torch.no_grad()
-def backbone_features(net: GlobalNet, x: torch.Tensor, chunk: int = 32, desc: str = "features") -> torch.Tensor:
-    net.backbone.eval()
-    out = [net.backbone(x[i:i + chunk]) for i in progress(range(0, len(x), chunk), desc=desc,
-                                                           total=(len(x) + chunk - 1) // chunk, unit="chunk")]
+def backbone_features(net: GlobalNet, x: torch.Tensor, chunk: int = 32, desc: str = "frozen cache") -> torch.Tensor:
+    """The output of the network's frozen part for every input (the input itself if none)."""
+    if not net.frozen_backbone:
+        return x
+    net.eval()
+    out = [net.frozen(x[i:i + chunk]) for i in progress(range(0, len(x), chunk), desc=desc,
+                                                         total=(len(x) + chunk - 1) // chunk, unit="chunk")]
     return torch.cat(out)
 
 
-def init_netvlad(net: GlobalNet, feats: torch.Tensor, seed: int, max_features: int = 40000) -> float:
-    """k-means (seeded) on L2-normalised local features sampled from the maps in ``feats``."""
+@torch.no_grad()
+def local_features(net: GlobalNet, feats: torch.Tensor, chunk: int = 32, limit: int = 200) -> torch.Tensor:
+    """Backbone output maps of up to ``limit`` evenly spaced frames (for k-means / whitening)."""
+    net.eval()
+    sub = feats[:: max(1, len(feats) // limit)]
+    return torch.cat([net.local_features(sub[i:i + chunk].float()) for i in range(0, len(sub), chunk)])
+
+
+def init_netvlad(net: GlobalNet, maps: torch.Tensor, seed: int, max_features: int = 40000) -> float:
+    """k-means (seeded) on L2-normalised local features sampled from backbone maps."""
     g = torch.Generator().manual_seed(seed)
-    f = torch.nn.functional.normalize(feats.float(), dim=1).permute(0, 2, 3, 1).reshape(-1, feats.shape[1])
+    f = torch.nn.functional.normalize(maps.float(), dim=1).permute(0, 2, 3, 1).reshape(-1, maps.shape[1])
     take = torch.randperm(len(f), generator=g)[:max_features]
     sample = f[take]
     c = kmeans(sample, net.netvlad.clusters, iters=25, seed=seed)
@@ -78,12 +119,10 @@ def init_netvlad(net: GlobalNet, feats: torch.Tensor, seed: int, max_features: i
 
 
 @torch.no_grad()
-def all_descriptors(net: GlobalNet, x: torch.Tensor, cached_feats: torch.Tensor | None, chunk: int) -> torch.Tensor:
+def all_descriptors(net: GlobalNet, x: torch.Tensor, cached_feats: torch.Tensor, chunk: int) -> torch.Tensor:
+    """Descriptors of every frame from the cached frozen-part outputs (eval mode)."""
     net.eval()
-    out = []
-    for i in range(0, len(x), chunk):
-        out.append(net.head(cached_feats[i:i + chunk].float()) if cached_feats is not None else net(x[i:i + chunk]))
-    return torch.cat(out)
+    return torch.cat([net.head(cached_feats[i:i + chunk].float()) for i in range(0, len(cached_feats), chunk)])
 
 
 def triplet_loss(da: torch.Tensor, dp: torch.Tensor, dn: torch.Tensor, margin: float) -> torch.Tensor:
@@ -102,8 +141,10 @@ def _batch_loss_and_step(net, opt, batch, x, feats, margin, chunk) -> tuple[floa
     nj = min(len(ns) for _, _, ns in batch)
     ineg = torch.tensor([[pos_of[n] for n in ns[:nj].tolist()] for _, _, ns in batch])
     net.train()
-    src = feats if feats is not None else x
-    run = (lambda t: net.head(t.float())) if feats is not None else net
+    src = feats
+
+    def run(t):
+        return net.head(t.float())
     # pass 1: descriptors without graph; loss gradient w.r.t. them
     with torch.no_grad():
         d = torch.cat([run(src[uniq[i:i + chunk]]) for i in range(0, len(uniq), chunk)])
@@ -149,12 +190,13 @@ def train_global(frames, out_dir, modality: str = "rgb", conf_name: str | None =
         raise ValueError(f"conf {conf_name!r} is a {conf['modality']} branch, --modality says {modality}")
     net = GlobalNet(conf, xfeat_weights=xfeat_weights)
     t0 = time.time()
-    x, poses = load_inputs(frames, conf, max_frames=max_frames, stride=stride)
-    thr = mining_thresholds(poses)
-    pos, neg = mine_pairs(poses, thr)
-    log(f"{len(x)} frames, mining {json.dumps(thr)}: {int((pos.sum(1) > 0).sum())} anchors with positives, "
+    x, poses, place = load_inputs(frames, conf, max_frames=max_frames, stride=stride)
+    pos, neg, thrs = mine_places(poses, place)
+    thr = thrs[0] if len(thrs) == 1 else thrs
+    log(f"{len(x)} frames of {len(thrs)} place(s), mining {json.dumps(thr)}: "
+        f"{int((pos.sum(1) > 0).sum())} anchors with positives, "
         f"mean {pos.sum(1).mean():.1f} positives / {neg.sum(1).mean():.1f} negatives per frame")
-    feats = backbone_features(net, x, desc="backbone cache") if net.frozen_backbone else None
+    feats = backbone_features(net, x)
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=lr)
     history = []
@@ -168,11 +210,11 @@ def train_global(frames, out_dir, modality: str = "rgb", conf_name: str | None =
         if imagenet and conf["backbone"] == "resnet18":
             from .resnet import load_imagenet
             load_imagenet(net.backbone, torch.load(imagenet, map_location="cpu", weights_only=True), str(imagenet))
-        f0 = feats if feats is not None else backbone_features(net, x[:: max(1, len(x) // 200)], desc="k-means sample")
-        alpha = init_netvlad(net, f0, seed)
+        alpha = init_netvlad(net, local_features(net, feats, chunk), seed)
         if net.whiten is not None:
             with torch.no_grad():
-                net.whiten.init_pca(torch.cat([net.netvlad(f) for f in _feature_chunks(net, x, feats, chunk)]))
+                net.whiten.init_pca(torch.cat([net.netvlad(local_features(net, feats[i:i + chunk], chunk))
+                                               for i in range(0, len(feats), chunk)]))
         history.append({"epoch": 0, "init": "k-means", "netvlad_alpha": alpha, "seconds": round(time.time() - t0, 1)})
         _save(ckpt_path, net, opt, 0, history, conf, thr, seed, frames)
     rng = np.random.default_rng(seed)
@@ -196,23 +238,29 @@ def train_global(frames, out_dir, modality: str = "rgb", conf_name: str | None =
         log(json.dumps(history[-1]))
         _save(ckpt_path, net, opt, epoch, history, conf, thr, seed, frames, rng)
     (out_dir / "history.json").write_text(json.dumps({"conf": conf, "mining": thr, "history": history,
-                                                      "frames": str(frames), "seed": seed}, indent=1) + "\n")
+                                                      "frames": [str(f) for f in ([frames] if isinstance(frames, (str, Path)) else frames)],
+                                                      "seed": seed}, indent=1) + "\n")
     return ckpt_path
 
 
-def _feature_chunks(net, x, feats, chunk):
-    with torch.no_grad():
-        for i in range(0, len(x), chunk):
-            yield feats[i:i + chunk].float() if feats is not None else net.backbone(x[i:i + chunk])
-
-
-def _save(path: Path, net, opt, epoch, history, conf, thr, seed, frames, rng=None) -> None:
-    state = {"np_rng": rng.bit_generator.state if rng is not None else None, "format": "rgbd-reloc-global/1", "conf": conf, "state_dict": net.state_dict(),
-             "optimizer": opt.state_dict(), "epoch": epoch, "history": history, "mining": thr,
-             "seed": seed, "frames": str(frames), "rng": _rng_state()}
+def save_checkpoint(path, net, conf: dict, opt=None, epoch: int = 0, history=(), mining=None,
+                    seed: int = 0, frames=None, rng: np.random.Generator | None = None) -> Path:
+    """A plain-dict checkpoint (tensors, numbers, strings; loadable with ``weights_only=True``)."""
+    path = Path(path)
+    state = {"format": "rgbd-reloc-global/1", "conf": conf, "state_dict": net.state_dict(),
+             "optimizer": opt.state_dict() if opt is not None else None, "epoch": int(epoch),
+             "history": list(history), "mining": mining, "seed": seed,
+             "frames": str(frames) if frames is not None else None, "rng": _rng_state(),
+             "np_rng": rng.bit_generator.state if rng is not None else None}
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     tmp.replace(path)
+    return path
+
+
+def _save(path: Path, net, opt, epoch, history, conf, thr, seed, frames, rng=None) -> None:
+    fr = frames if isinstance(frames, (str, Path)) else ", ".join(map(str, frames))
+    save_checkpoint(path, net, conf, opt, epoch, history, thr, seed, fr, rng)
 
 
 def load_checkpoint(path, xfeat_weights=None) -> tuple[GlobalNet, dict]:
@@ -239,8 +287,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="reloc-train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
-    g = sub.add_parser("global", help="train a global branch (NetVLAD) on a frame folder with poses")
-    g.add_argument("--frames", required=True, help="frame folder with poses (native, TUM or 7-Scenes)")
+    g = sub.add_parser("global", help="train a global branch (NetVLAD) on a frame folder with poses",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g.add_argument("--frames", required=True, nargs="+",
+                   help="frame folder(s) with poses (native, TUM or 7-Scenes); walks of one synthetic "
+                        "scene (folders beside its scene.json) share a place, other folders are places of their own")
     g.add_argument("--modality", choices=["rgb", "depth"], required=True)
     g.add_argument("--conf", default=None, help="named conf (rgb, rgb-resnet18, depth; default: the modality)")
     g.add_argument("--out", required=True, help="output folder (checkpoint.pt, history.json)")
