@@ -41,7 +41,7 @@ def test_run_writes_outputs_and_scores(split, tmp_path, capsys):
     cache = root / "cache"
     out = tmp_path / "out"
     assert run_main([str(query), "--map", str(mapdir), "--out", str(out), "--cache-dir", str(cache),
-                     "--viz", str(tmp_path / "viz")]) == 0
+                     "--global", "thumbnail", "--viz", str(tmp_path / "viz")]) == 0
     printed = capsys.readouterr()
     assert "| run |" in printed.out and "full 5cm/5deg" in printed.out
     res = [json.loads(line) for line in _lines(out / "results.jsonl")]
@@ -62,14 +62,14 @@ def test_run_writes_outputs_and_scores(split, tmp_path, capsys):
     assert cv2.imread(str(tmp_path / "viz" / "000000.png")) is not None
     # A second run on the same frames reuses the cached map.
     assert run_main([str(query), "--map", str(mapdir), "--out", str(tmp_path / "again"),
-                     "--cache-dir", str(cache), "--limit", "1"]) == 0
+                     "--cache-dir", str(cache), "--global", "thumbnail", "--limit", "1"]) == 0
     assert "map: cached" in capsys.readouterr().err
 
 
 def test_resume_skips_done_frames_and_survives_a_torn_line(split, tmp_path, capsys):
     mapdir, query, root = split
     out = tmp_path / "out"
-    common = ["--map", str(mapdir), "--out", str(out), "--cache-dir", str(root / "cache")]
+    common = ["--map", str(mapdir), "--out", str(out), "--cache-dir", str(root / "cache"), "--global", "thumbnail"]
     assert run_main([str(query), *common, "--limit", "4"]) == 0
     first = _lines(out / "results.jsonl")
     assert len(first) == 4
@@ -90,7 +90,8 @@ def test_a_broken_frame_is_recorded_and_the_run_goes_on(split, tmp_path):
     bad = _write_split(src, range(3), tmp_path / "q")
     (bad / "color" / "000001.jpg").write_bytes(b"not a jpeg")
     out = tmp_path / "out"
-    assert run_main([str(bad), "--map", str(mapdir), "--out", str(out), "--cache-dir", str(root / "cache")]) == 0
+    assert run_main([str(bad), "--map", str(mapdir), "--out", str(out), "--cache-dir", str(root / "cache"),
+                     "--global", "thumbnail"]) == 0
     res = [json.loads(line) for line in _lines(out / "results.jsonl")]
     assert [r["status"] for r in res][1] == "error" and "000001.jpg" in res[1]["reason"]
     assert res[0]["ok"] and res[2]["ok"]
@@ -117,6 +118,6 @@ def test_live_replay_dispatches_to_run_live(split, tmp_path):
     mapdir, query, root = split
     out = tmp_path / "live"
     assert run_main(["--live", "--map", str(mapdir), "--replay", str(query), "--limit", "2", "--out", str(out),
-                     "--cache-dir", str(root / "cache")]) == 0
+                     "--cache-dir", str(root / "cache"), "--global", "thumbnail"]) == 0
     res = [json.loads(line) for line in _lines(out / "results.jsonl")]
     assert len(res) == 2 and all(r["ok"] for r in res)
