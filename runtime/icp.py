@@ -36,6 +36,7 @@ class IcpConfig:
     search_keep: int = 4                 # ... best grid hypotheses (by a quick score) that go to ICP
     search_points: int = 600
     max_range: float = 6.0               # query depth beyond this is ignored (metres)
+    noise_weights: bool = True           # weight residuals by 1/sigma(z)^2 of a Kinect-like sensor
     huber: float = 0.02                  # metres
     inlier_distance: float = 0.03        # fitness: a point within this of a keyframe surface
     seed: int = 0
@@ -233,8 +234,15 @@ def _free_space(st: _Stack, proj):
     return seen.any(0), viol.any(0)
 
 
-def _gn_step(Pw: np.ndarray, assoc, huber: float, center: np.ndarray):
-    """One Gauss-Newton step of the point-to-plane error; returns (delta 6-vector, H, residuals)."""
+def depth_sigma(z: np.ndarray) -> np.ndarray:
+    """Axial depth noise (metres) of a structured-light sensor at range z: 1.2 mm + 1.9 mm (z - 0.4)^2
+    (Nguyen, Izadi, Lovell 2012, Kinect v1)."""
+    return 0.0012 + 0.0019 * (np.asarray(z) - 0.4) ** 2
+
+
+def _gn_step(Pw: np.ndarray, assoc, huber: float, center: np.ndarray, zsrc: np.ndarray | None = None):
+    """One Gauss-Newton step of the point-to-plane error; returns (delta 6-vector, H, residuals).
+    With ``zsrc`` (the source points' ranges) each residual is weighted by (sigma(1 m) / sigma(z))^2."""
     idx, q, n = assoc
     if len(idx) == 0:
         return None, None, np.zeros(0)
@@ -243,6 +251,8 @@ def _gn_step(Pw: np.ndarray, assoc, huber: float, center: np.ndarray):
     J = np.concatenate([np.cross(p - center, n), n], axis=1)
     a = np.abs(r)
     w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12))
+    if zsrc is not None:
+        w = w * (depth_sigma(1.0) / depth_sigma(zsrc[idx])) ** 2
     Jw = J * w[:, None]
     H = Jw.T @ J
     g = Jw.T @ r
@@ -261,19 +271,71 @@ def _apply(T: np.ndarray, delta: np.ndarray, center: np.ndarray) -> np.ndarray:
 
 
 def align(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, iterations: int,
-          huber: float = 0.02) -> np.ndarray:
+          huber: float = 0.02, noise_weights: bool = False) -> np.ndarray:
     """Point-to-plane ICP of camera-frame points against the targets from T_init; returns T_wc."""
     st = _stack(targets)
     T = np.asarray(T_init, np.float64).copy()
+    zsrc = np.linalg.norm(src_cam, axis=1) if noise_weights else None
     for _ in range(int(iterations)):
         Pw = transform(T, src_cam)
         assoc = _associate(Pw, st, threshold)
         center = Pw.mean(0)
-        delta, _, r = _gn_step(Pw, assoc, huber, center)
+        delta, _, r = _gn_step(Pw, assoc, huber, center, zsrc)
         if delta is None or len(r) < 6:
             break
         T = _apply(T, delta, center)
         if np.linalg.norm(delta[:3]) < 1e-4 and np.linalg.norm(delta[3:]) < 1e-4:
+            break
+    return T
+
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    z = np.zeros(len(a))
+    return np.stack([np.stack([z, -a[:, 2], a[:, 1]], -1), np.stack([a[:, 2], z, -a[:, 0]], -1),
+                     np.stack([-a[:, 1], a[:, 0], z], -1)], 1)
+
+
+def align_joint(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, iterations: int,
+                feat_cam: np.ndarray, feat_world: np.ndarray, huber: float = 0.02,
+                feat_huber: float = 0.03) -> np.ndarray:
+    """Gauss-Newton on two kinds of evidence at once: point-to-plane distances of the query depth to
+    the keyframes' surfaces, and 3D distances of matched feature points (query camera frame) to
+    their world points. Each kind gets the same total weight, whatever its count, so that neither
+    the ~2000 depth points nor the matched features decide alone. Returns T_wc."""
+    st = _stack(targets)
+    T = np.asarray(T_init, np.float64).copy()
+    fc = np.asarray(feat_cam, np.float64)
+    fw = np.asarray(feat_world, np.float64)
+    for _ in range(int(iterations)):
+        Pw = transform(T, src_cam)
+        Fw = transform(T, fc)
+        center = Pw.mean(0)
+        H = np.zeros((6, 6))
+        g = np.zeros(6)
+        idx, q, n = _associate(Pw, st, threshold)
+        if len(idx) >= 6:
+            p = Pw[idx]
+            r = np.einsum("ij,ij->i", p - q, n)
+            J = np.concatenate([np.cross(p - center, n), n], axis=1)
+            a = np.abs(r)
+            w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12)) / len(r)
+            H += (J * w[:, None]).T @ J
+            g += (J * w[:, None]).T @ r
+        if len(fc) >= 3:
+            rf = Fw - fw                                        # (M, 3)
+            e = np.linalg.norm(rf, axis=1)
+            wf = np.where(e <= feat_huber, 1.0, feat_huber / np.maximum(e, 1e-12)) / len(rf)
+            Jf = np.concatenate([-_skew(Fw - center), np.broadcast_to(np.eye(3), (len(rf), 3, 3))], axis=2)
+            H += np.einsum("m,mki,mkj->ij", wf, Jf, Jf)
+            g += np.einsum("m,mki,mk->i", wf, Jf, rf)
+        if not np.any(H):
+            break
+        try:
+            delta = -np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            break
+        T = _apply(T, delta, center)
+        if np.linalg.norm(delta[:3]) < 1e-5 and np.linalg.norm(delta[3:]) < 1e-5:
             break
     return T
 
@@ -364,14 +426,14 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     # coarse level for every hypothesis, keep the best few
     scored = []
     for h in hyps:
-        T = align(levels[0], targets, h, conf.thresholds[0], conf.iterations[0], conf.huber)
+        T = align(levels[0], targets, h, conf.thresholds[0], conf.iterations[0], conf.huber, conf.noise_weights)
         ev = evaluate(levels[0], targets, T, conf.thresholds[-1] * 2)
         scored.append((ev["fitness"] - ev["violation"], T))
     scored.sort(key=lambda x: -x[0])
     finals = []
     for _, T in scored[: max(conf.keep_after_coarse, 1)]:
         for lvl in range(1, len(levels)):
-            T = align(levels[lvl], targets, T, conf.thresholds[lvl], conf.iterations[lvl], conf.huber)
+            T = align(levels[lvl], targets, T, conf.thresholds[lvl], conf.iterations[lvl], conf.huber, conf.noise_weights)
         ev = evaluate(levels[-1], targets, T, conf.inlier_distance)
         finals.append((ev["fitness"] - ev["violation"], T, ev))
     finals.sort(key=lambda x: -x[0])
@@ -413,7 +475,26 @@ def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_i
         src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range), conf.max_points, rng)
         if len(src) < 50:
             return None
-        T = align(src, targets, T, conf.thresholds[i], conf.iterations[i], conf.huber)
+        T = align(src, targets, T, conf.thresholds[i], conf.iterations[i], conf.huber, conf.noise_weights)
+    return T
+
+
+def refine_joint(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
+                 feat_cam: np.ndarray, feat_world: np.ndarray, conf: IcpConfig | None = None) -> np.ndarray | None:
+    """``align_joint`` over the last ``conf.refine_levels`` levels; None without usable depth."""
+    conf = conf or IcpConfig()
+    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
+    if not targets or query_depth is None:
+        return None
+    targets = _Stack(targets)
+    rng = np.random.default_rng(conf.seed)
+    n = len(conf.strides)
+    T = np.asarray(T_init, np.float64)
+    for i in range(max(n - conf.refine_levels, 0), n):
+        src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range), conf.max_points, rng)
+        if len(src) < 50:
+            return None
+        T = align_joint(src, targets, T, conf.thresholds[i], conf.iterations[i], feat_cam, feat_world, conf.huber)
     return T
 
 

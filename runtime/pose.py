@@ -34,7 +34,7 @@ import numpy as np
 from .camera import Intrinsics
 from .features import Features
 from .geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
-from .icp import IcpConfig, depth_evidence, localize_depth, refine_pose
+from .icp import IcpConfig, depth_evidence, localize_depth, refine_joint, refine_pose
 from .matching import match_mutual
 
 
@@ -67,7 +67,7 @@ class PoseConfig:
     # 2D-3D fallback
     pnp_reprojection_px: float = 6.0
     pnp_iterations: int = 1000
-    # refinement: "" | "pnp" | "icp" | "pnp+icp"
+    # refinement: "" | "pnp" | "icp" (depth only) | "joint" (depth and the feature inliers together)
     refine: str = "icp"
     # gate (calibrated on map frames with scripts/pose_dev/calibrate_gate.py, docs/pose.md)
     min_correspondences: int = 8
@@ -299,8 +299,12 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if "pnp" in conf.refine and inl.sum() >= 6:
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
     refined = {}
-    if "icp" in conf.refine and method == "kabsch" and _icp_possible(query_depth, cands):
-        r = refine_pose(query_depth, intr, cands, T, conf.icp)
+    if ("icp" in conf.refine or "joint" in conf.refine) and method == "kabsch" and _icp_possible(query_depth, cands):
+        if "joint" in conf.refine:
+            Pq_in, _ = lift_keypoints(uv[inl], query_depth, intr)
+            r = refine_joint(query_depth, intr, cands, T, Pq_in, Xw[inl], conf.icp)
+        else:
+            r = refine_pose(query_depth, intr, cands, T, conf.icp)
         if r is not None:
             shift = float(np.linalg.norm(r[:3, 3] - T[:3, 3]))
             turn = rotation_error_deg(r, T)

@@ -68,7 +68,9 @@ def collect(a):
     for k in range(a.start, len(src), a.every):
         fr = src[k]
         gt = orthonormal(fr.pose)
-        gap = int(rng.integers(10, 41))
+        gap = int(rng.integers(a.gap[0], a.gap[1] + 1))
+        if rng.random() < a.other_pass:
+            gap = 100          # only keyframes from other passes of the camera through the room
         d = np.linalg.norm(T[:, :3, 3] - gt[:3, 3], axis=1)
         ang = np.array([rotation_error_deg(t, gt) for t in T])
         score = d + ang / 100.0
@@ -170,6 +172,9 @@ def main(argv=None):
     c.add_argument("--features", default="xfeat")
     c.add_argument("--max-features", type=int, default=2048)
     c.add_argument("--every", type=int, default=3)
+    c.add_argument("--gap", type=int, nargs=2, default=(10, 40), help="removed neighbours (frame numbers)")
+    c.add_argument("--other-pass", type=float, default=0.0,
+                   help="share of queries whose candidates come only from other passes (gap 100)")
     c.add_argument("--start", type=int, default=0, help="first keyframe (with --every: a disjoint subset)")
     c.add_argument("--threshold", type=float, default=0.03)
     c.add_argument("--seed", type=int, default=0)
