@@ -54,14 +54,22 @@ def fused(q_rgb, q_dep, m_rgb, m_dep, alpha: float) -> np.ndarray:
         return alpha * d(q_rgb, m_rgb) + (1 - alpha) * d(q_dep, m_dep)
 
 
+def _descriptor(model, modality: str, threads):
+    """An ONNX global model, or ``thumbnail`` for the runtime's classical baseline."""
+    if str(model) == "thumbnail":
+        from rgbd_reloc.runtime.thumbnail import ThumbnailDepth, ThumbnailRGB
+        return ThumbnailRGB() if modality == "rgb" else ThumbnailDepth()
+    return GlobalDescriptor(model, threads=threads)
+
+
 def evaluate_split(split, rgb_model, depth_model, threads: int | None = 2, alphas=ALPHAS,
                    cache: dict | None = None) -> dict:
     """Recall@1/@5 for RGB only, depth only and each fused alpha. ``cache`` (optional dict) keeps
     map descriptors across protocols that share a map."""
     split = Path(split)
     msrc, qsrc = open_frames(split / "map"), open_frames(split / "query")
-    rgb = GlobalDescriptor(rgb_model, threads=threads)
-    dep = GlobalDescriptor(depth_model, threads=threads)
+    rgb = _descriptor(rgb_model, "rgb", threads)
+    dep = _descriptor(depth_model, "depth", threads)
     cache = cache if cache is not None else {}
     key = (str(msrc.root.resolve()), rgb.sha256, dep.sha256)
     if key not in cache:
@@ -88,8 +96,8 @@ def format_rows(rows: list[tuple[str, str, dict]], alphas=ALPHAS) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--split", action="append", required=True, help="split folder with map/ and query/ (repeatable)")
-    p.add_argument("--rgb", required=True, help="global-rgb ONNX model")
-    p.add_argument("--depth", required=True, help="global-depth ONNX model")
+    p.add_argument("--rgb", required=True, help="global-rgb ONNX model (or 'thumbnail')")
+    p.add_argument("--depth", required=True, help="global-depth ONNX model (or 'thumbnail')")
     p.add_argument("--label", default="models", help="label of this model pair in the table")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", default=None, help="append the results (one JSON line per split) to this file")

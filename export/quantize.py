@@ -31,34 +31,59 @@ def _variant_meta(meta: dict, precision: str, **extra) -> dict:
     return m
 
 
+def toposort(graph: onnx.GraphProto) -> None:
+    """Reorder ``graph.node`` topologically in place (the fp16 converter appends its input casts
+    at the end, which onnx.checker rejects)."""
+    produced = {i.name for i in graph.input} | {i.name for i in graph.initializer} | {""}
+    nodes = list(graph.node)
+    done: list = []
+    pending = nodes
+    while pending:
+        rest = []
+        for n in pending:
+            if all(i in produced for i in n.input):
+                done.append(n)
+                produced.update(n.output)
+            else:
+                rest.append(n)
+        if len(rest) == len(pending):
+            raise ValueError(f"graph has a cycle or a missing input near node {rest[0].name}")
+        pending = rest
+    del graph.node[:]
+    graph.node.extend(done)
+
+
 def to_fp16(src, out) -> Path:
     from onnxruntime.transformers.float16 import convert_float_to_float16
     model = onnx.load(str(src))
     meta = _meta_of(model, src)
     half = convert_float_to_float16(model, keep_io_types=True, disable_shape_infer=False)
+    toposort(half.graph)
     return finalize(half, Path(out), _variant_meta(meta, "fp16", converted_from=Path(src).name))
 
 
-def calibration_inputs(frames, meta: dict, count: int = 32, seed: int = 0) -> list[np.ndarray]:
-    """``count`` frames of a folder, chosen evenly (seeded offset), as network inputs."""
+def calibration_inputs(frames, meta: dict, count: int = 32, seed: int = 0, indices=None) -> list[np.ndarray]:
+    """``count`` frames of a folder (of ``indices`` if given), chosen evenly with a seeded offset,
+    as network inputs."""
     from rgbd_reloc.runtime.frames import open_frames
     src = open_frames(frames)
     rng = np.random.default_rng(seed)
-    n = len(src)
+    pool = list(range(len(src))) if indices is None else list(indices)
+    n = len(pool)
     step = max(1, n // count)
     start = int(rng.integers(0, step))
-    idx = list(range(start, n, step))[:count]
+    idx = [pool[k] for k in range(start, n, step)][:count]
     depth = meta["input"].get("channels") == "depth"
     return [prepare(src[i].depth() if depth else src[i].color(), meta)[0] for i in idx]
 
 
-def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0) -> Path:
+def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0, indices=None) -> Path:
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     model = onnx.load(str(src))
     meta = _meta_of(model, src)
-    inputs = calibration_inputs(calib_frames, meta, count, seed)
+    inputs = calibration_inputs(calib_frames, meta, count, seed, indices)
     name = model.graph.input[0].name
 
     class Reader(CalibrationDataReader):

@@ -177,3 +177,16 @@ def test_global_export_parity(exported, kitchen_dir):
     with pytest.raises(ValueError, match="depth image in metres"):
         gd(frames[0].color())
     assert model_metadata(make_conf("depth"))["kind"] == "global-depth"
+
+
+def test_recall_definition():
+    from rgbd_reloc.export.evaluate import correct_matrix, recall_at
+    q = np.stack([np.eye(4)] * 2)
+    m = np.stack([np.eye(4)] * 3)
+    m[0, 0, 3] = 0.25                                        # 25 cm away: correct
+    m[1, :3, :3] = g.rotvec_to_R(np.array([0, np.radians(35), 0]))   # 35 deg: wrong
+    m[2, 0, 3] = 0.35                                        # 35 cm: wrong
+    c = correct_matrix(q, m)
+    assert c.tolist() == [[True, False, False]] * 2
+    dist = np.array([[0.1, 0.2, 0.3], [0.3, 0.2, 0.1]])
+    assert recall_at(dist, c, ks=(1, 3)) == {"r@1": 50.0, "r@3": 100.0}
