@@ -72,8 +72,8 @@ class PoseConfig:
     # gate (calibrated on map frames with scripts/pose_dev/calibrate_gate.py, docs/pose.md)
     min_correspondences: int = 8
     min_inliers: int = 12                # unique query keypoints among the inliers
-    min_inlier_ratio: float = 0.08       # inliers / matched query keypoints
-    min_spread: float = 0.08             # metres: 2nd principal std of the inlier 3D points
+    min_inlier_ratio: float = 0.10       # inliers / matched query keypoints
+    min_spread: float = 0.20             # metres: 2nd principal std of the inlier 3D points
     max_rmse: float = 0.025              # metres, of the 3D inliers
     pnp_min_inliers: int = 60
     pnp_min_inlier_ratio: float = 0.3
