@@ -51,6 +51,35 @@ def bench_xfeat(model_path, weights, image, threads: int = 2, runs: int = 20) ->
     return res
 
 
+def pair_report(model_path, src, starts=(0, 300, 600, 900), gap: int = 10, threads: int = 2) -> dict:
+    """Mutual-NN matches, RANSAC-Kabsch inliers and relative-pose error on frame pairs
+    (i, i + gap) of ``src``, plus the median dense latency on its first frame."""
+    from rgbd_reloc.runtime import geometry as g
+    from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor
+    from rgbd_reloc.runtime.preprocess import prepare_color
+
+    ex = OnnxLocalExtractor(model_path, threads=threads)
+    pairs = []
+    for i0 in starts:
+        f0, f1 = src[i0], src[i0 + gap]
+        a, b = ex(f0.color()), ex(f1.color())
+        s = a.descriptors @ b.descriptors.T
+        i, j = s.argmax(1), s.argmax(0)
+        ok = j[i] == np.arange(len(i))
+        m = np.stack([np.nonzero(ok)[0], i[ok]], 1)
+        P, v0 = g.lift_keypoints(a.keypoints[m[:, 0]], f0.depth(), src.intrinsics)
+        Q, v1 = g.lift_keypoints(b.keypoints[m[:, 1]], f1.depth(), src.intrinsics)
+        v = v0 & v1
+        r = g.ransac_kabsch(P[v], Q[v], threshold=0.03, seed=0)
+        gt = g.inv_se3(f1.pose) @ f0.pose
+        pairs.append({"pair": [i0, i0 + gap], "matches": int(len(m)), "inliers": int(r.num_inliers),
+                      "t_err_cm": round(100 * g.translation_error(r.T, gt), 2),
+                      "r_err_deg": round(g.rotation_error_deg(r.T, gt), 2)})
+    x, _ = prepare_color(src[0].color(), ex.model.meta)
+    t = _time(lambda: ex.model.run(x), 10)
+    return {"model": str(model_path), "pairs": pairs, "dense_median_ms": round(float(np.median(t)), 1)}
+
+
 def main(argv=None) -> int:
     from rgbd_reloc.runtime.frames import open_frames
 
@@ -62,7 +91,14 @@ def main(argv=None) -> int:
                    help="frame folder; its first frame is the input (640x480 for the kitchen)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--variants", nargs="+", default=None,
+                   help="instead: inliers on kitchen pairs (i, i+10) and latency of each of these local models")
     a = p.parse_args(argv)
+    if a.variants:
+        src = open_frames(a.frames)
+        for m in a.variants:
+            print(json.dumps(pair_report(m, src, threads=a.threads)))
+        return 0
     img = open_frames(a.frames)[0].color()
     print(json.dumps(bench_xfeat(a.model, a.weights, img, a.threads, a.runs), indent=1))
     return 0

@@ -23,9 +23,22 @@ from rgbd_reloc.runtime.global_desc import GlobalDescriptor
 ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
-def describe(model: GlobalDescriptor, src, desc: str = "") -> np.ndarray:
+def describe(model: GlobalDescriptor, src, desc: str = "", cache_dir=None) -> np.ndarray:
+    """Descriptors of every frame of ``src``; with ``cache_dir``, kept on disk per (model sha256,
+    frame folder) so that a model evaluated again is not run again."""
+    import hashlib
+    path = None
+    if cache_dir is not None:
+        key = hashlib.sha256(f"{model.sha256}|{Path(src.root).resolve()}|{len(src)}".encode()).hexdigest()[:24]
+        path = Path(cache_dir) / f"{key}.npy"
+        if path.is_file():
+            return np.load(path, allow_pickle=False)
     depth = model.kind == "global-depth"
-    return np.stack([model(f.depth() if depth else f.color()) for f in progress(src, desc=desc, total=len(src))])
+    out = np.stack([model(f.depth() if depth else f.color()) for f in progress(src, desc=desc, total=len(src))])
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, out, allow_pickle=False)
+    return out
 
 
 def correct_matrix(q_poses: np.ndarray, m_poses: np.ndarray, max_t: float = 0.3, max_deg: float = 30.0) -> np.ndarray:
@@ -63,7 +76,7 @@ def _descriptor(model, modality: str, threads):
 
 
 def evaluate_split(split, rgb_model, depth_model, threads: int | None = 2, alphas=ALPHAS,
-                   cache: dict | None = None) -> dict:
+                   cache: dict | None = None, cache_dir=None) -> dict:
     """Recall@1/@5 for RGB only, depth only and each fused alpha. ``cache`` (optional dict) keeps
     map descriptors across protocols that share a map."""
     split = Path(split)
@@ -73,9 +86,9 @@ def evaluate_split(split, rgb_model, depth_model, threads: int | None = 2, alpha
     cache = cache if cache is not None else {}
     key = (str(msrc.root.resolve()), rgb.sha256, dep.sha256)
     if key not in cache:
-        cache[key] = (describe(rgb, msrc, "map rgb"), describe(dep, msrc, "map depth"))
+        cache[key] = (describe(rgb, msrc, "map rgb", cache_dir), describe(dep, msrc, "map depth", cache_dir))
     m_rgb, m_dep = cache[key]
-    q_rgb, q_dep = describe(rgb, qsrc, "query rgb"), describe(dep, qsrc, "query depth")
+    q_rgb, q_dep = describe(rgb, qsrc, "query rgb", cache_dir), describe(dep, qsrc, "query depth", cache_dir)
     corr = correct_matrix(np.stack([f.pose for f in qsrc]), np.stack([f.pose for f in msrc]))
     res = {"queries": len(qsrc), "reachable": int(corr.any(1).sum())}
     for a in alphas:
@@ -100,11 +113,12 @@ def main(argv=None) -> int:
     p.add_argument("--depth", required=True, help="global-depth ONNX model (or 'thumbnail')")
     p.add_argument("--label", default="models", help="label of this model pair in the table")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--cache", default=None, help="folder to keep descriptors in (per model sha256 and frame folder)")
     p.add_argument("--json", default=None, help="append the results (one JSON line per split) to this file")
     a = p.parse_args(argv)
     rows, cache = [], {}
     for s in a.split:
-        r = evaluate_split(s, a.rgb, a.depth, a.threads, cache=cache)
+        r = evaluate_split(s, a.rgb, a.depth, a.threads, cache=cache, cache_dir=a.cache)
         rows.append((Path(s).name, a.label, r))
         if a.json:
             with open(a.json, "a") as f:

@@ -104,7 +104,7 @@ def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0, indices=None
         qm = onnx.load(str(q))
     return finalize(qm, Path(out), _variant_meta(meta, "int8", converted_from=Path(src).name, quant_format="QDQ",
                                                  per_channel=True, calibration_frames=count,
-                                                 calibration_source=Path(calib_frames).name))
+                                                 calibration_source="/".join(Path(calib_frames).parts[-2:])))
 
 
 def variant_path(src, precision: str) -> Path:
@@ -124,7 +124,7 @@ def _cmd(args) -> int:
                 raise ValueError("int8 needs --calib FRAMES (frames of the map to calibrate on)")
             to_int8(args.model, out, args.calib, args.count, args.seed)
             cmd = (f"reloc-export variants --model {Path(args.model).name} --precision int8 "
-                   f"--calib {Path(args.calib).name} --count {args.count} --seed {args.seed}")
+                   f"--calib {'/'.join(Path(args.calib).parts[-2:])} --count {args.count} --seed {args.seed}")
         update_manifest(out, command=cmd, derived_from=Path(args.model).name)
         print(f"wrote {out}")
     return 0
