@@ -123,3 +123,23 @@ def test_asift_finds_more_keypoints_than_its_sift_budget(kitchen):
     img = kitchen[410].color()
     assert (f.keypoints[:, 0] >= 0).all() and (f.keypoints[:, 0] < img.shape[1]).all()
     assert (f.keypoints[:, 1] >= 0).all() and (f.keypoints[:, 1] < img.shape[0]).all()
+
+
+def test_binary_matcher_agrees_with_a_numpy_reference():
+    rng = np.random.default_rng(5)
+    a = rng.integers(0, 256, size=(400, 32), dtype=np.uint8)
+    b = a.copy()
+    b[150:] = rng.integers(0, 256, size=(250, 32), dtype=np.uint8)
+    flip = rng.integers(0, 256, size=(150, 32), dtype=np.uint8) & rng.integers(0, 256, size=(150, 32), dtype=np.uint8) \
+        & rng.integers(0, 256, size=(150, 32), dtype=np.uint8)       # flip about 1/8 of the bits
+    b[:150] ^= flip
+    D = distance_matrix(a, b).astype(float)
+    rows = np.arange(len(a))
+    nn = D.argmin(1)
+    d1 = D[rows, nn]
+    mutual = d1 <= D.min(0)[nn]
+    D[rows, nn] = np.inf
+    keep = mutual & (d1 < 0.8 * D.min(1))
+    ref = set(zip(rows[keep].tolist(), nn[keep].tolist()))
+    got = set(map(tuple, match_descriptors(a, b, ratio=0.8).tolist()))
+    assert got == ref and len(ref) >= 140
