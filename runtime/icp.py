@@ -90,8 +90,8 @@ def downsample_depth(depth: np.ndarray, intr: Intrinsics, factor: int = 4,
     lo, hi = blk.min(-1), blk.max(-1)
     ok = (lo > 0) & (hi - lo <= max_jump_rel * lo)
     small = np.where(ok, blk.mean(-1), 0.0).astype(np.float32)
-    return small, intr.scaled(ws, hs) if (ws * f, hs * f) == (w, h) else \
-        Intrinsics(ws, hs, intr.fx / f, intr.fy / f, (intr.cx + 0.5) / f - 0.5, (intr.cy + 0.5) / f - 0.5)
+    # pixel i of the small image is centred on f*i + f/2 - 0.5: Intrinsics.scaled's convention
+    return small, Intrinsics(ws, hs, intr.fx / f, intr.fy / f, (intr.cx + 0.5) / f - 0.5, (intr.cy + 0.5) / f - 0.5)
 
 
 def points_and_normals(depth: np.ndarray, intr: Intrinsics, max_jump_rel: float = 0.05):
