@@ -7,6 +7,7 @@ started AT the ground-truth pose. A large drift means the ground truth and the k
 (placed with their ground-truth poses) disagree there, so no depth-based pose can be within that
 distance of the ground truth.
 """
+import argparse
 import sys
 from pathlib import Path
 
@@ -21,11 +22,14 @@ from rgbd_reloc.runtime.icp import IcpConfig, refine_pose  # noqa: E402
 
 
 def main(argv=None):
-    a = sys.argv[1:] if argv is None else argv
-    root = Path("/tmp/splits") / a[0]
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("protocol", help="a split under /tmp/splits written by ../shared/tools/make_split.py")
+    ap.add_argument("names", nargs="+", help="query frame names, e.g. 000150")
+    a = ap.parse_args(argv)
+    root = Path("/tmp/splits") / a.protocol
     views = build_views(root / "map", "xfeat", 2048)
     for fr in open_frames(root / "query"):
-        if fr.name not in a[1:]:
+        if fr.name not in a.names:
             continue
         gt = orthonormal(fr.pose)
         cands = [views[i] for i in oracle(gt, views, 5)]
