@@ -50,6 +50,18 @@ class KeyframeView:
     depth_intrinsics: Intrinsics | None = None   # intrinsics of ``depth`` at its resolution
     cache: dict = field(default_factory=dict, repr=False, compare=False)   # ICP target, computed once
 
+    def __post_init__(self):
+        n = len(self.features)
+        if np.shape(self.points_w) != (n, 3) or np.shape(self.valid) != (n,):
+            raise ValueError(f"keyframe {self.name}: {n} keypoints but points_w {np.shape(self.points_w)} "
+                             f"and valid {np.shape(self.valid)}")
+        if self.depth is not None:
+            if self.depth_intrinsics is None:
+                raise ValueError(f"keyframe {self.name}: a depth image needs its depth_intrinsics")
+            if np.shape(self.depth) != (self.depth_intrinsics.height, self.depth_intrinsics.width):
+                raise ValueError(f"keyframe {self.name}: depth is {np.shape(self.depth)[::-1]}, its intrinsics say "
+                                 f"{self.depth_intrinsics.width}x{self.depth_intrinsics.height}")
+
 
 @dataclass(frozen=True)
 class PoseConfig:

@@ -144,3 +144,11 @@ def test_inlier_spread_is_small_for_a_line_and_large_for_a_plane():
     plane = transform(se3(rotvec_to_R([0.3, 0.2, 0.1]), [1, 2, 3]), plane)
     assert inlier_spread(line) < 0.01
     assert 0.2 < inlier_spread(plane) < 0.35
+
+
+def test_keyframe_view_refuses_inconsistent_arrays(setup):
+    kf = setup["near"][0]
+    with pytest.raises(ValueError, match="keypoints but points_w"):
+        KeyframeView(kf.name, kf.T_wc, kf.features, kf.points_w[:-1], kf.valid, kf.depth, kf.depth_intrinsics)
+    with pytest.raises(ValueError, match="its intrinsics say 160x120"):
+        KeyframeView(kf.name, kf.T_wc, kf.features, kf.points_w, kf.valid, kf.depth[:-1], kf.depth_intrinsics)
