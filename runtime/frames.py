@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from .camera import SEVEN_SCENES_DEFAULT, TUM_CAMERAS, Intrinsics
-from .geometry import interpolate_pose, read_tum_trajectory, tum_line
+from .geometry import interpolate_pose, nearest_rotation, read_tum_trajectory, tum_line
 
 NATIVE_FORMAT = "rgbd-reloc-frames/1"
 SEVEN_SCENES_FPS = 30.0  # 7-Scenes has no timestamps: frame i is given time i / 30 s
@@ -307,7 +307,12 @@ def _open_7scenes(root: Path) -> FrameSource:
                 T = np.loadtxt(ppath).reshape(4, 4)
             except ValueError as e:
                 raise FrameFormatError(f"{ppath}: expected a 4x4 matrix ({e})") from None
-            pose = T if np.isfinite(T).all() else None
+            if np.isfinite(T).all():
+                # 7-Scenes rotations are slightly off orthonormal (det ~0.9997): keep the nearest rotation.
+                pose = T.copy()
+                pose[:3, :3] = nearest_rotation(T[:3, :3])
+            else:
+                pose = None
         frames.append(Frame(i, i / SEVEN_SCENES_FPS, colour[i], root / f"frame-{i:06d}.depth.png", intr,
                             1000.0, pose, invalid_values=(0, 65535), name=f"frame-{i:06d}"))
     return FrameSource(root, "7scenes", frames, intr, 1000.0)

@@ -80,6 +80,13 @@ def se3(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation matrix closest to M in the Frobenius norm (SVD projection onto SO(3))."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=np.float64))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ D @ Vt
+
+
 def inv_se3(T: np.ndarray) -> np.ndarray:
     R, t = T[:3, :3], T[:3, 3]
     return se3(R.T, -R.T @ t)
@@ -219,8 +226,12 @@ def translation_error(T_est: np.ndarray, T_gt: np.ndarray) -> float:
 
 
 def rotation_error_deg(T_est: np.ndarray, T_gt: np.ndarray) -> float:
-    """Angle of the relative rotation (degrees)."""
-    R = T_est[:3, :3].T @ T_gt[:3, :3]
+    """Angle of the relative rotation (degrees).
+
+    The relative rotation is projected onto SO(3) first: stored ground truth is not always
+    orthonormal (7-Scenes matrices have det ~0.9997, which alone reads as 1.4 degrees).
+    """
+    R = nearest_rotation(T_est[:3, :3].T @ T_gt[:3, :3])
     c = (np.trace(R) - 1.0) / 2.0
     return float(np.degrees(math.acos(min(1.0, max(-1.0, c)))))
 

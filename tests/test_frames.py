@@ -163,3 +163,13 @@ def test_tum_without_intrinsics_asks_for_camera(tum_dir, tmp_path):
     (dst / "intrinsics.json").write_text(json.dumps({"width": 640, "height": 480, "fx": 500, "fy": 501,
                                                      "cx": 320, "cy": 240}))
     assert open_frames(dst).intrinsics.fy == 501
+
+
+def test_kitchen_poses_are_proper_rotations(kitchen_dir):
+    src = open_frames(kitchen_dir)
+    for i in (0, 430, 999):
+        R = src[i].pose[:3, :3]
+        assert np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) == pytest.approx(1.0, abs=1e-9)
+        raw = np.loadtxt(kitchen_dir / f"frame-{i:06d}.pose.txt")
+        assert np.allclose(raw[:3, 3], src[i].pose[:3, 3])
+        assert np.abs(raw[:3, :3] - R).max() < 1e-3     # the stored matrix was only slightly off

@@ -142,3 +142,11 @@ def test_ransac_is_seeded_and_fails_cleanly():
     b = ransac_kabsch(P, Q, threshold=0.01, seed=7)
     assert (a is None and b is None) or np.array_equal(a.inliers, b.inliers)
     assert ransac_kabsch(P[:2], Q[:2]) is None
+
+
+def test_rotation_error_of_a_slightly_non_orthonormal_matrix_is_zero_against_itself():
+    R = rotvec_to_R([0.3, -0.2, 0.5]) * 0.9999          # det ~0.9997, as 7-Scenes stores its poses
+    T = se3(R, [1, 2, 3])
+    assert rotation_error_deg(T, T) < 1e-6
+    assert rotation_error_deg(T, se3(rotvec_to_R([0.3, -0.2, 0.5]) @ rotvec_to_R([0, 0, np.radians(3)]),
+                                     [1, 2, 3])) == pytest.approx(3.0, abs=0.01)
