@@ -91,33 +91,20 @@ def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None)
     if kind == "netvlad":
         from .global_desc import GlobalDescriptor
         from .onnx_model import default_model_path
-        out = []
-        for k in ("global-rgb", "global-depth"):
-            p = Path(default_model_path(k))
-            if not p.is_file():
-                raise FileNotFoundError(f"{p}: the {k} ONNX model is not installed; use --global thumbnail")
-            g = GlobalDescriptor(p, threads=threads)
-            if not getattr(g, "name", None):
-                try:
-                    g.name = p.stem
-                except AttributeError:
-                    pass
-            out.append(g)
-        return tuple(out)
+        # default_model_path names the missing file and how to regenerate it.
+        return tuple(GlobalDescriptor(default_model_path(k), threads=threads) for k in ("global-rgb", "global-depth"))
     raise ValueError(f"unknown global descriptor {kind!r}; one of {', '.join(GLOBAL_KINDS)}")
 
 
 def default_global() -> str:
     """``netvlad`` when both ONNX global models are installed, else ``thumbnail``."""
+    from .onnx_model import default_model_path
     try:
-        from .onnx_model import default_model_path
-        if all(Path(default_model_path(k)).is_file() for k in ("global-rgb", "global-depth")):
-            import importlib.util
-            if importlib.util.find_spec(__package__ + ".global_desc") is not None:
-                return "netvlad"
-    except Exception:  # noqa: BLE001 - no models installed or the loader module is absent
-        pass
-    return "thumbnail"
+        for k in ("global-rgb", "global-depth"):
+            default_model_path(k)
+    except (FileNotFoundError, ValueError):
+        return "thumbnail"
+    return "netvlad"
 
 
 # --------------------------------------------------------------------------- the API
