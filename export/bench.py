@@ -2,8 +2,9 @@
 
     python -m rgbd_reloc.export.bench --model models/xfeat.onnx --threads 2 --runs 20
 
-Prints the median / p90 milliseconds of: onnxruntime dense inference, the NumPy post-processing
-(NMS, top-k, sampling) and torch eager dense inference of the same network on the same tensor.
+Prints the median / p90 milliseconds of: onnxruntime dense inference, the whole extractor
+(preprocessing, onnxruntime, NumPy NMS/top-k/sampling) and torch eager dense inference of the same
+network on the same tensor, run interleaved, with the machine's load average.
 """
 from __future__ import annotations
 
@@ -43,11 +44,23 @@ def bench_xfeat(model_path, weights, image, threads: int = 2, runs: int = 20) ->
         with torch.inference_mode():
             net(xt)
 
-    res = {"input": list(x.shape), "threads": threads, "runs": runs}
-    for name, fn in [("ort_dense", lambda: ex.model.run(x)), ("ort_full_extract", lambda: ex(image)),
-                     ("torch_eager_dense", torch_run)]:
-        t = _time(fn, runs)
-        res[name] = {"median_ms": round(float(np.median(t)), 2), "p90_ms": round(float(np.percentile(t, 90)), 2)}
+    res = {"input": list(x.shape), "threads": threads, "runs": runs, "interleaved": True}
+    fns = {"ort_dense": lambda: ex.model.run(x), "ort_full_extract": lambda: ex(image),
+           "torch_eager_dense": torch_run}
+    # interleaved (one run of each in turn), so a load change on a shared machine hits all alike
+    times = {k: [] for k in fns}
+    for k, fn in fns.items():
+        for _ in range(3):
+            fn()
+    for _ in range(runs):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[k].append((time.perf_counter() - t) * 1e3)
+    for k, t in times.items():
+        res[k] = {"median_ms": round(float(np.median(t)), 2), "p90_ms": round(float(np.percentile(t, 90)), 2)}
+    import os
+    res["load_average_1min"] = round(os.getloadavg()[0], 2)
     return res
 
 

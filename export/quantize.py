@@ -2,9 +2,11 @@
 
 - fp16: weights and activations in float16 (onnxruntime's converter), inputs and outputs kept
   float32 so callers do not change.
-- int8: static quantisation in QDQ format, weights per-channel int8 (symmetric), activations
-  uint8, calibrated (MinMax) on frames of the map (``--calib`` frame folder), preprocessed by the
-  runtime from the model's own metadata. Never dynamic quantisation (bad for CNNs).
+- int8: static quantisation in QDQ format of the convolutions, weights per-channel int8
+  (symmetric), activations uint8, calibrated on frames of the map (``--calib`` frame folder,
+  preprocessed by the runtime from the model's own metadata) with the 99.999th-percentile
+  range (MinMax lost 13 points of depth recall@1 on kitchen-hard, percentile none). The
+  NetVLAD/whitening head stays float. Never dynamic quantisation (bad for CNNs).
 The ``rgbd_reloc.*`` metadata is carried over with ``export.precision`` updated.
 """
 from __future__ import annotations
@@ -77,8 +79,10 @@ def calibration_inputs(frames, meta: dict, count: int = 32, seed: int = 0, indic
     return [prepare(src[i].depth() if depth else src[i].color(), meta)[0] for i in idx]
 
 
-def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0, indices=None) -> Path:
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0, indices=None,
+            method: str = "percentile") -> Path:
+    from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
+                                          quantize_static)
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     model = onnx.load(str(src))
@@ -98,13 +102,27 @@ def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0, indices=None
         pre = Path(td) / "pre.onnx"
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
         q = Path(td) / "q.onnx"
+        exclude = float_nodes(onnx.load(str(pre)))
         quantize_static(str(pre), str(q), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        op_types_to_quantize=["Conv"], nodes_to_exclude=exclude,
+                        calibrate_method={"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
+                                          "entropy": CalibrationMethod.Entropy}[method],
                         extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
         qm = onnx.load(str(q))
     return finalize(qm, Path(out), _variant_meta(meta, "int8", converted_from=Path(src).name, quant_format="QDQ",
                                                  per_channel=True, calibration_frames=count,
+                                                 calibration_method=method, float_nodes=exclude,
                                                  calibration_source="/".join(Path(calib_frames).parts[-2:])))
+
+
+def float_nodes(model: onnx.ModelProto, keep_float=("netvlad", "whiten")) -> list[str]:
+    """Nodes left in float: those reading a weight of the NetVLAD / whitening head (its soft
+    assignment and residual aggregation are sensitive; the convolutions of the backbone are
+    where the time goes)."""
+    inits = {i.name for i in model.graph.initializer}
+    return [n.name for n in model.graph.node
+            if any(i in inits and any(k in i.lower() for k in keep_float) for i in n.input)]
 
 
 def variant_path(src, precision: str) -> Path:
@@ -125,7 +143,11 @@ def _cmd(args) -> int:
             to_int8(args.model, out, args.calib, args.count, args.seed)
             cmd = (f"reloc-export variants --model {Path(args.model).name} --precision int8 "
                    f"--calib {'/'.join(Path(args.calib).parts[-2:])} --count {args.count} --seed {args.seed}")
-        update_manifest(out, command=cmd, derived_from=Path(args.model).name)
+        from .manifest import read_manifest
+        parent = read_manifest(Path(args.model).parent)["models"].get(Path(args.model).name, {})
+        update_manifest(out, command=cmd, derived_from=Path(args.model).name,
+                        source=f"{prec} conversion of {Path(args.model).name}: {parent.get('source', '')}".strip(": "),
+                        licence=parent.get("licence", "that of " + Path(args.model).name))
         print(f"wrote {out}")
     return 0
 
