@@ -99,7 +99,9 @@ def kmeans(x: np.ndarray | torch.Tensor, k: int, iters: int = 30, seed: int = 0)
         d2 = torch.minimum(d2, ((x - x[i]) ** 2).sum(1))
     c = torch.stack(centres)
     for _ in range(iters):
-        lab = torch.cdist(x, c).argmin(1)
+        # direct (not matrix-product) distances: each one independent of thread scheduling, so an
+        # argmin tie never flips between runs on a loaded machine
+        lab = torch.cdist(x, c, compute_mode="donot_use_mm_for_euclid_dist").argmin(1)
         new = torch.zeros_like(c).index_add_(0, lab, x)
         cnt = torch.bincount(lab, minlength=k).float()
         empty = cnt == 0

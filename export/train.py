@@ -224,6 +224,9 @@ def train_global(frames, out_dir, modality: str = "rgb", conf_name: str | None =
         te = time.time()
         d = all_descriptors(net, x, feats, chunk).numpy()
         trip = hardest(d, pos, neg, negatives, positive=positive, rng=rng)
+        if not trip:
+            raise ValueError(f"{frames}: no frame has both a positive and a negative under the mining "
+                             f"rule {json.dumps(thr)}; the map needs views farther apart or facing away")
         order = rng.permutation(len(trip))
         losses, actives = [], []
         bar = progress(range(0, len(order), batch), desc=f"epoch {epoch}/{epochs}",
