@@ -5,7 +5,7 @@ Subcommands (each a function ``export_*(..., out) -> Path`` with a thin CLI arou
 - ``global``: a trained global branch checkpoint (``reloc-train global``) -> global-rgb / -depth.
 - ``superpoint``: a SuperPoint checkpoint in either public layout -> local-feature model.
 - ``variants``: fp16 and static int8 (QDQ, per-channel) versions of an exported fp32 model.
-- ``manifest``: check models/manifest.json against the files (each export command updates it)..
+- ``manifest``: check models/manifest.json against the files (each export command updates it).
 """
 from __future__ import annotations
 
