@@ -32,7 +32,7 @@ ONNX_BACKENDS = ("xfeat", "superpoint")
 BACKENDS = ONNX_BACKENDS + OPENCV_BACKENDS
 GLOBAL_KINDS = ("thumbnail", "netvlad")
 # Retrieved keyframes within 10 cm and 10 degrees of a better-ranked one are passed over: on
-# kitchen-hard with thumbnail descriptors this lifts recall@5 from 76 % to 92 % (docs/runtime.md).
+# kitchen-hard with thumbnail descriptors this lifts recall@5 from 76 % to 92 % (BENCHMARKS.md).
 DIVERSITY = (0.10, 10.0)
 
 
