@@ -280,6 +280,13 @@ def main(argv=None) -> int:
                 ap.error("--live needs --map")
             from ..live import run_live
             alpha = a.alpha if a.alpha == "auto" else float(a.alpha)
+            if a.replay is None:  # no camera: say so within seconds, before building a map from frames
+                from ..oak import OakError, require_device
+                try:
+                    require_device()
+                except OakError as e:
+                    print(f"reloc-run: error: {e}", file=sys.stderr)
+                    return 2
             mpath = resolve_map(a.map, a.features, a.global_desc, Path(a.cache_dir or default_cache_dir()),
                                 threads=a.threads, log=log)
             return int(run_live(mpath, out_dir=a.out, record_dir=a.record, replay=a.replay, max_frames=a.limit,
