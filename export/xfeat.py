@@ -12,12 +12,13 @@ descriptor map L2-normalised per pixel.
 """
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from rgbd_reloc.runtime.onnx_model import sha256_file  # noqa: F401  (one checksum for both sides)
 
 CELL = 8          # the keypoint head predicts one of 8x8 positions per cell (or "none")
 DESC_DIM = 64
@@ -132,14 +133,6 @@ class XFeatDense(nn.Module):
         heat = depth_to_space(prob)
         desc = F.normalize(feats, p=2.0, dim=1, eps=1e-12)
         return heat, reliability, desc
-
-
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load_xfeat(weights) -> XFeat:
