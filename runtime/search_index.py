@@ -105,11 +105,12 @@ def _build_faiss(map_rgb, map_depth, backend: str, nlist, nprobe, hnsw_m, ef_sea
         index.hnsw.efConstruction = 80
         index.hnsw.efSearch = int(ef_search)
     else:
-        nlist = int(nlist or max(16, min(4096, round(4 * np.sqrt(n)))))
+        # 4 sqrt(n) lists, at most 1024: k-means training and assignment stay within a minute at 1M on 2 cores.
+        nlist = int(nlist or max(16, min(1024, round(4 * np.sqrt(n)))))
         quantizer = faiss.IndexFlatIP(d)
         index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_INNER_PRODUCT)
         rng = np.random.default_rng(seed)
-        pick = np.sort(rng.choice(n, size=min(n, 64 * nlist), replace=False))
+        pick = np.sort(rng.choice(n, size=min(n, 40 * nlist), replace=False))
         train = np.hstack([map_rgb[pick], map_depth[pick]]).astype(np.float32)
         index.cp.seed = int(seed)
         index.train(train)
