@@ -457,45 +457,47 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     return res
 
 
+def _refine(query_depth, intrinsics, candidates, T_init, conf: IcpConfig, levels, step) -> np.ndarray | None:
+    """ICP over the given pyramid levels, ``step(src, targets, T, level) -> T`` per level; None
+    without usable depth."""
+    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
+    if not targets or query_depth is None:
+        return None
+    targets = _Stack(targets)
+    rng = np.random.default_rng(conf.seed)
+    T = np.asarray(T_init, np.float64)
+    for i in levels:
+        src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range), conf.max_points, rng)
+        if len(src) < 50:
+            return None
+        T = step(src, targets, T, i)
+    return T
+
+
+def _last_levels(conf: IcpConfig) -> range:
+    n = len(conf.strides)
+    return range(max(n - conf.refine_levels, 0), n)
+
+
 def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
                 conf: IcpConfig | None = None, all_levels: bool = False) -> np.ndarray | None:
     """Point-to-plane ICP from a pose that is already close (e.g. from features): the last
     ``conf.refine_levels`` levels of ``conf``, or every level coarse-to-fine with ``all_levels``.
     None without usable depth."""
     conf = conf or IcpConfig()
-    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
-    if not targets or query_depth is None:
-        return None
-    targets = _Stack(targets)
-    rng = np.random.default_rng(conf.seed)
-    n = len(conf.strides)
-    lv = range(n) if all_levels else range(max(n - conf.refine_levels, 0), n)
-    T = np.asarray(T_init, np.float64)
-    for i in lv:
-        src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range), conf.max_points, rng)
-        if len(src) < 50:
-            return None
-        T = align(src, targets, T, conf.thresholds[i], conf.iterations[i], conf.huber, conf.noise_weights)
-    return T
+    levels = range(len(conf.strides)) if all_levels else _last_levels(conf)
+    return _refine(query_depth, intrinsics, candidates, T_init, conf, levels,
+                   lambda src, tg, T, i: align(src, tg, T, conf.thresholds[i], conf.iterations[i], conf.huber,
+                                               conf.noise_weights))
 
 
 def refine_joint(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
                  feat_cam: np.ndarray, feat_world: np.ndarray, conf: IcpConfig | None = None) -> np.ndarray | None:
     """``align_joint`` over the last ``conf.refine_levels`` levels; None without usable depth."""
     conf = conf or IcpConfig()
-    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
-    if not targets or query_depth is None:
-        return None
-    targets = _Stack(targets)
-    rng = np.random.default_rng(conf.seed)
-    n = len(conf.strides)
-    T = np.asarray(T_init, np.float64)
-    for i in range(max(n - conf.refine_levels, 0), n):
-        src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range), conf.max_points, rng)
-        if len(src) < 50:
-            return None
-        T = align_joint(src, targets, T, conf.thresholds[i], conf.iterations[i], feat_cam, feat_world, conf.huber)
-    return T
+    return _refine(query_depth, intrinsics, candidates, T_init, conf, _last_levels(conf),
+                   lambda src, tg, T, i: align_joint(src, tg, T, conf.thresholds[i], conf.iterations[i],
+                                                     feat_cam, feat_world, conf.huber))
 
 
 def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T: np.ndarray,
