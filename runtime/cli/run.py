@@ -54,6 +54,21 @@ def _fingerprint(root: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def _models_tag(features: str, global_desc: str) -> str:
+    """Short hash of the installed ONNX models a map of these settings is built with, so that a
+    cached map is rebuilt, not refused, after the models change."""
+    from ..onnx_model import default_model_path, sha256_file
+    kinds = ([features] if features in ("xfeat", "superpoint") else []) + \
+        (["global-rgb", "global-depth"] if global_desc == "netvlad" else [])
+    h = hashlib.sha256()
+    for kind in kinds:
+        try:
+            h.update(sha256_file(default_model_path(kind)).encode())
+        except (FileNotFoundError, ValueError):
+            h.update(b"missing")
+    return h.hexdigest()[:8]
+
+
 def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_dir: Path,
                 max_features: int = 2000, threads: int | None = None, log=print) -> Path:
     """A map folder as it is, or a frame directory built into a cached map (reused when already built)."""
@@ -65,7 +80,7 @@ def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_di
     open_frames(p)  # reports a malformed frame directory with the file at fault
     features = features or default_features()
     global_desc = global_desc or default_global()
-    key = f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}"
+    key = f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{_models_tag(features, global_desc)}"
     out = Path(cache_dir) / key
     if (out / "header.json").is_file():
         try:
