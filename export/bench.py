@@ -64,30 +64,35 @@ def bench_xfeat(model_path, weights, image, threads: int = 2, runs: int = 20) ->
     return res
 
 
+def pair_pose(ex, src, i0: int, gap: int = 10) -> dict:
+    """Frames i0 and i0 + gap of ``src``: mutual-NN matches (the runtime's matcher, no ratio test),
+    lifted with depth, RANSAC-Kabsch at 3 cm; inliers and error against the ground-truth motion."""
+    from rgbd_reloc.runtime import geometry as g
+    from rgbd_reloc.runtime.matching import match_mutual
+
+    f0, f1 = src[i0], src[i0 + gap]
+    a, b = ex(f0.color()), ex(f1.color())
+    m = match_mutual(a, b, ratio=1.0)
+    P, v0 = g.lift_keypoints(a.keypoints[m[:, 0]], f0.depth(), src.intrinsics)
+    Q, v1 = g.lift_keypoints(b.keypoints[m[:, 1]], f1.depth(), src.intrinsics)
+    v = v0 & v1
+    r = g.ransac_kabsch(P[v], Q[v], threshold=0.03, seed=0)
+    gt = g.inv_se3(f1.pose) @ f0.pose
+    return {"pair": [i0, i0 + gap], "matches": int(len(m)), "inliers": int(r.num_inliers),
+            "t_err_cm": round(100 * g.translation_error(r.T, gt), 2),
+            "r_err_deg": round(g.rotation_error_deg(r.T, gt), 2)}
+
+
 def pair_report(model_path, src, starts=(0, 300, 600, 900), gap: int = 10, threads: int = 2) -> dict:
     """Mutual-NN matches, RANSAC-Kabsch inliers and relative-pose error on frame pairs
     (i, i + gap) of ``src``, plus the median dense latency on its first frame."""
-    from rgbd_reloc.runtime import geometry as g
     from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor
     from rgbd_reloc.runtime.preprocess import prepare_color
 
     ex = OnnxLocalExtractor(model_path, threads=threads)
     pairs = []
     for i0 in starts:
-        f0, f1 = src[i0], src[i0 + gap]
-        a, b = ex(f0.color()), ex(f1.color())
-        s = a.descriptors @ b.descriptors.T
-        i, j = s.argmax(1), s.argmax(0)
-        ok = j[i] == np.arange(len(i))
-        m = np.stack([np.nonzero(ok)[0], i[ok]], 1)
-        P, v0 = g.lift_keypoints(a.keypoints[m[:, 0]], f0.depth(), src.intrinsics)
-        Q, v1 = g.lift_keypoints(b.keypoints[m[:, 1]], f1.depth(), src.intrinsics)
-        v = v0 & v1
-        r = g.ransac_kabsch(P[v], Q[v], threshold=0.03, seed=0)
-        gt = g.inv_se3(f1.pose) @ f0.pose
-        pairs.append({"pair": [i0, i0 + gap], "matches": int(len(m)), "inliers": int(r.num_inliers),
-                      "t_err_cm": round(100 * g.translation_error(r.T, gt), 2),
-                      "r_err_deg": round(g.rotation_error_deg(r.T, gt), 2)})
+        pairs.append(pair_pose(ex, src, i0, gap))
     x, _ = prepare_color(src[0].color(), ex.model.meta)
     t = _time(lambda: ex.model.run(x), 10)
     return {"model": str(model_path), "pairs": pairs, "dense_median_ms": round(float(np.median(t)), 1)}

@@ -9,9 +9,9 @@ import pytest
 
 pytest.importorskip("torch")
 
+from rgbd_reloc.export.bench import pair_pose  # noqa: E402
 from rgbd_reloc.export.evaluate import correct_matrix, recall_at  # noqa: E402
 from rgbd_reloc.export.quantize import to_fp16, to_int8  # noqa: E402
-from rgbd_reloc.runtime import geometry as g  # noqa: E402
 from rgbd_reloc.runtime.frames import open_frames  # noqa: E402
 from rgbd_reloc.runtime.global_desc import GlobalDescriptor  # noqa: E402
 from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor  # noqa: E402
@@ -59,18 +59,8 @@ def test_fp16_descriptor_cosine(xfeat_variants, kitchen):
 
 
 def _pair_inliers(ex, kitchen, i0):
-    f0, f1 = kitchen[i0], kitchen[i0 + 10]
-    a, b = ex(f0.color()), ex(f1.color())
-    s = a.descriptors @ b.descriptors.T
-    i, j = s.argmax(1), s.argmax(0)
-    ok = j[i] == np.arange(len(i))
-    m = np.stack([np.nonzero(ok)[0], i[ok]], 1)
-    P, v0 = g.lift_keypoints(a.keypoints[m[:, 0]], f0.depth(), kitchen.intrinsics)
-    Q, v1 = g.lift_keypoints(b.keypoints[m[:, 1]], f1.depth(), kitchen.intrinsics)
-    v = v0 & v1
-    r = g.ransac_kabsch(P[v], Q[v], threshold=0.03, seed=0)
-    gt = g.inv_se3(f1.pose) @ f0.pose
-    return r.num_inliers, g.translation_error(r.T, gt), g.rotation_error_deg(r.T, gt)
+    r = pair_pose(ex, kitchen, i0, 10)
+    return r["inliers"], r["t_err_cm"] / 100.0, r["r_err_deg"]
 
 
 @pytest.mark.parametrize("i0", [101, 611])     # pairs inside query stretches, not calibration frames

@@ -62,15 +62,6 @@ NEAR = (424, 436)
 FAR = (700, 712, 724)
 
 
-def orthonormal(T):
-    """Ground truth with its rotation projected onto SO(3): 7-Scenes rotations have det ~0.9997, and
-    rotation_error_deg of such a pose against itself is over 1 degree."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = np.array(T, dtype=np.float64, copy=True)
-    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    return out
-
-
 @pytest.fixture(scope="module")
 def kitchen(kitchen_dir):
     return open_frames(kitchen_dir)
@@ -79,13 +70,13 @@ def kitchen(kitchen_dir):
 def _view(fr):
     small, sintr = downsample_depth(fr.depth(), fr.intrinsics, 4)
     empty = Features.empty(128)
-    return KeyframeView(fr.name, orthonormal(fr.pose), empty, np.zeros((0, 3)), np.zeros(0, bool), small, sintr)
+    return KeyframeView(fr.name, fr.pose, empty, np.zeros((0, 3)), np.zeros(0, bool), small, sintr)
 
 
 @pytest.fixture(scope="module")
 def scene(kitchen):
     q = kitchen[QUERY]
-    q.pose = orthonormal(q.pose)
+    q.pose = q.pose
     return dict(q=q, depth=q.depth(), near=[_view(kitchen[i]) for i in NEAR],
                 far=[_view(kitchen[i]) for i in FAR])
 

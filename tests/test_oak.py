@@ -540,13 +540,6 @@ def test_the_device_pipeline_uses_only_names_this_depthai_has():
         oak.build_rgbd_pipeline(dai.Pipeline(createImplicitDevice=False), oak.OakConfig())
 
 
-def _orthonormal(T):
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = T.copy()
-    out[:3, :3] = U @ Vt
-    return out
-
-
 def test_poses_from_a_robot_trajectory_are_attached_to_a_recording(kitchen, tmp_path):
     from rgbd_reloc.runtime.cli.record import main
     from rgbd_reloc.runtime.geometry import inv_se3, quat_from_R, se3, rotvec_to_R, write_tum_trajectory
@@ -560,7 +553,7 @@ def test_poses_from_a_robot_trajectory_are_attached_to_a_recording(kitchen, tmp_
     R_bc = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]) @ rotvec_to_R(np.array([0.0, 0.02, 0.0]))
     T_bc = se3(R_bc, np.array([0.10, 0.0, 0.20]))
     t0 = 1.7e9
-    gt = [_orthonormal(fr.pose) for fr in src]       # 7-Scenes' rotations are orthonormal to ~1e-4 only
+    gt = [fr.pose for fr in src]       # the reader projects 7-Scenes rotations onto SO(3)
     ts = [t0 + fr.timestamp for fr in src][::2]
     Tb = [T @ inv_se3(T_bc) for T in gt][::2]
     write_tum_trajectory(tmp_path / "odom.txt", ts, Tb)

@@ -16,15 +16,6 @@ NEAR = (416, 422, 438, 444)           # keyframes around the query (4-14 frames 
 FAR = (700, 712, 724, 736)            # keyframes from another part of the kitchen (about 1.9 m away)
 
 
-def orthonormal(T):
-    """Ground truth with its rotation projected onto SO(3): 7-Scenes rotations have det ~0.9997, and
-    rotation_error_deg of such a pose against itself is over 1 degree."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = np.array(T, dtype=np.float64, copy=True)
-    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    return out
-
-
 @pytest.fixture(scope="module")
 def kitchen(kitchen_dir):
     return open_frames(kitchen_dir)
@@ -40,7 +31,7 @@ def setup(request, kitchen):
         depth = fr.depth()
         P, valid = lift_keypoints(f.keypoints, depth, fr.intrinsics)
         small, sintr = downsample_depth(depth, fr.intrinsics, 4)
-        T = orthonormal(fr.pose)
+        T = fr.pose
         return KeyframeView(fr.name, T, f, transform(T, P), valid, small, sintr)
 
     q = kitchen[QUERY]
@@ -49,7 +40,7 @@ def setup(request, kitchen):
 
 
 def _err(T, gt):
-    gt = orthonormal(gt)
+    gt = gt
     return translation_error(T, gt), rotation_error_deg(T, gt)
 
 

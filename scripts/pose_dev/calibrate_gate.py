@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from oracle_eval import build_views, make_extractor, orthonormal, parse_set  # noqa: E402
+from oracle_eval import build_views, make_extractor, parse_set  # noqa: E402
 
 from rgbd_reloc.runtime.frames import open_frames  # noqa: E402
 from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error  # noqa: E402
@@ -67,7 +67,7 @@ def collect(a):
     out = open(a.out, "w")
     for k in range(a.start, len(src), a.every):
         fr = src[k]
-        gt = orthonormal(fr.pose)
+        gt = fr.pose
         gap = int(rng.integers(a.gap[0], a.gap[1] + 1))
         if rng.random() < a.other_pass:
             gap = 100          # only keyframes from other passes of the camera through the room

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from oracle_eval import build_views, oracle, orthonormal  # noqa: E402
+from oracle_eval import build_views, oracle  # noqa: E402
 
 from rgbd_reloc.runtime.frames import open_frames  # noqa: E402
 from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error  # noqa: E402
@@ -31,7 +31,7 @@ def main(argv=None):
     for fr in open_frames(root / "query"):
         if fr.name not in a.names:
             continue
-        gt = orthonormal(fr.pose)
+        gt = fr.pose
         cands = [views[i] for i in oracle(gt, views, 5)]
         T = refine_pose(fr.depth(), fr.intrinsics, cands, gt, IcpConfig(), all_levels=True)
         print(f"{fr.name}: ICP from the ground truth ends {translation_error(T, gt) * 100:.1f} cm, "

@@ -26,16 +26,6 @@ from rgbd_reloc.runtime.pose import KeyframeView, PoseConfig, estimate_pose, wit
 CACHE = Path("/tmp/pose_dev_cache")
 
 
-def orthonormal(T: np.ndarray) -> np.ndarray:
-    """T with its rotation projected onto SO(3). 7-Scenes ground-truth rotations are not orthonormal
-    (det about 0.9997), and ``rotation_error_deg`` of such a pose against itself is 1-1.7 degrees."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    out = np.array(T, dtype=np.float64, copy=True)
-    out[:3, :3] = R
-    return out
-
-
 def make_extractor(name: str, max_features: int):
     if name == "xfeat":
         from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor
@@ -67,7 +57,7 @@ def build_views(map_dir: Path, features: str, max_features: int, depth_factor: i
         feats = Features(kp, de, sc)
         P, valid = lift_keypoints(kp, depth, fr.intrinsics)
         small, sintr = downsample_depth(depth, fr.intrinsics, depth_factor)
-        T = orthonormal(fr.pose)
+        T = fr.pose
         views.append(KeyframeView(fr.name, T, feats, transform(T, P), valid, small, sintr))
     if z is None:
         np.savez(cache, **store)
@@ -77,7 +67,7 @@ def build_views(map_dir: Path, features: str, max_features: int, depth_factor: i
 def oracle(T_q: np.ndarray, views, k: int, exclude=()) -> list[int]:
     t = np.array([v.T_wc[:3, 3] for v in views])
     d = np.linalg.norm(t - T_q[:3, 3], axis=1)
-    a = np.array([rotation_error_deg(v.T_wc, orthonormal(T_q)) for v in views])
+    a = np.array([rotation_error_deg(v.T_wc, T_q) for v in views])
     score = d + a / 100.0          # 1 deg ~ 1 cm
     score[list(exclude)] = np.inf
     return list(np.argsort(score)[:k])
@@ -135,7 +125,7 @@ def main(argv=None):
         est = estimate_pose(f, depth, fr.intrinsics, cands, conf)
         dt = (time.perf_counter() - t0) * 1e3
         T = est.T_attempt
-        gt = orthonormal(fr.pose)
+        gt = fr.pose
         te = translation_error(T, gt) if T is not None else float("inf")
         re = rotation_error_deg(T, gt) if T is not None else float("inf")
         rows.append(dict(name=fr.name, ok=est.ok, reason=est.reason, method=est.method, te=te, re=re,
