@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -62,6 +63,165 @@ def bench_xfeat(model_path, weights, image, threads: int = 2, runs: int = 20) ->
     import os
     res["load_average_1min"] = round(os.getloadavg()[0], 2)
     return res
+
+
+# ---- torch eager twins of the shipped networks, for ``reloc-bench models`` (runtime/bench_models.py) ----
+
+def _bn_after(conv_name: str, modules: dict) -> str | None:
+    """The BatchNorm that follows convolution ``conv_name`` in the export side's modules (XFeat's
+    ``...layer.0`` -> ``...layer.1``, ResNet's ``convN`` -> ``bnN``, ``downsample.0`` -> ``downsample.1``)."""
+    from torch import nn
+    head, _, last = conv_name.rpartition(".")
+    cands = []
+    if last.isdigit():
+        cands.append(f"{head}.{int(last) + 1}" if head else str(int(last) + 1))
+    if last.startswith("conv"):
+        cands.append(f"{head}.bn{last[4:]}" if head else f"bn{last[4:]}")
+    for c in cands:
+        if isinstance(modules.get(c), nn.BatchNorm2d):
+            return c
+    return None
+
+
+def global_net_from_onnx(onnx_path):
+    """The export side's ``GlobalNet`` rebuilt from an exported global branch alone: its conf from
+    the model's metadata, its weights from the graph's initializers.
+
+    The exporter folded every BatchNorm into the convolution before it (weight ``W'``, bias ``b'``,
+    no BatchNormalization node left), so each BatchNorm is set to pass ``W' x + b'`` through
+    unchanged (running mean 0 or -b', variance 1 - eps, scale 1): the eager module keeps the
+    architecture the branch was trained with (BatchNorm layers included) and computes the same
+    function as the ONNX graph. Parameters the graph does not use (XFeat's detector heads inside
+    the RGB trunk) stay at their initial values. Every parameter the graph uses must be found, or
+    this raises.
+    """
+    import onnx
+    import torch
+    from onnx import numpy_helper
+
+    from rgbd_reloc.runtime.onnx_model import parse_metadata
+
+    from .global_net import GlobalNet
+
+    model = onnx.load(str(onnx_path))
+    meta = parse_metadata({p.key: p.value for p in model.metadata_props}, str(onnx_path))
+    if meta["kind"] not in ("global-rgb", "global-depth") or "conf" not in meta:
+        raise ValueError(f"{onnx_path}: not an exported global branch with its conf in the metadata")
+    inits = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    net = GlobalNet(meta["conf"]).eval()
+    modules = dict(net.named_modules())
+    params = dict(net.named_parameters())
+    done: set[str] = set()
+
+    def put(name, value):
+        t = dict(net.named_parameters(), **dict(net.named_buffers()))[name]
+        v = torch.as_tensor(np.array(value), dtype=t.dtype).reshape(t.shape)
+        with torch.no_grad():
+            t.copy_(v)
+        done.add(name)
+
+    for node in model.graph.node:
+        if node.op_type != "Conv":
+            continue
+        wname = node.input[1]
+        conv = wname[: -len(".weight")] if wname.endswith(".weight") else None
+        if conv not in modules:
+            raise ValueError(f"{onnx_path}: Conv weight {wname!r} matches no module of GlobalNet")
+        bias = inits.get(node.input[2]) if len(node.input) > 2 and node.input[2] else None
+        put(f"{conv}.weight", inits[wname])
+        bn = _bn_after(conv, modules)
+        if bn is None:
+            if modules[conv].bias is not None:
+                put(f"{conv}.bias", bias if bias is not None else 0.0)
+            elif bias is not None:
+                raise ValueError(f"{onnx_path}: {conv} has a bias in the graph but neither a bias nor a BatchNorm here")
+            continue
+        m = modules[bn]
+        b = torch.zeros(m.num_features) if bias is None else torch.as_tensor(bias)
+        with torch.no_grad():
+            m.running_var.fill_(1.0 - m.eps)
+            if m.affine:
+                m.weight.fill_(1.0)
+                m.bias.copy_(b)
+                m.running_mean.zero_()
+                done.update({f"{bn}.weight", f"{bn}.bias"})
+            else:
+                m.running_mean.copy_(-b)
+    # NetVLAD's centroids: an initializer of their own, or folded into centroids[None] (1, K, D)
+    c = net.netvlad.centroids
+    if "netvlad.centroids" in inits:
+        put("netvlad.centroids", inits["netvlad.centroids"])
+    else:
+        mul_inputs = {i for n in model.graph.node if n.op_type == "Mul" for i in n.input}
+        cands = [k for k, v in inits.items() if k in mul_inputs and tuple(v.shape) == (1, *c.shape)]
+        if len(cands) != 1:
+            raise ValueError(f"{onnx_path}: cannot find NetVLAD's centroids among the initializers ({cands})")
+        put("netvlad.centroids", inits[cands[0]][0])
+    for name in params:
+        if name not in done and name in inits:
+            put(name, inits[name])
+    used = [n for n in params if not n.startswith(("backbone.net.heatmap_head", "backbone.net.keypoint_head",
+                                                    "backbone.net.fine_matcher"))]
+    missing = [n for n in used if n not in done]
+    if missing:
+        raise ValueError(f"{onnx_path}: no value in the graph for {', '.join(missing[:5])}"
+                         f"{' ...' if len(missing) > 5 else ''}")
+    return net.eval()
+
+
+def torch_network(network: str, onnx_path, xfeat_weights=None, checkpoint=None):
+    """(eager module, what it is) for a shipped network: ``xfeat`` -> ``XFeatDense`` with the
+    published XFeat checkpoint; ``global-rgb`` / ``global-depth`` -> ``GlobalNet`` from the training
+    checkpoint when one is given (its sha256 should be the model's ``source_sha256``), else rebuilt
+    from the ONNX file's initializers (``global_net_from_onnx``)."""
+    from rgbd_reloc.runtime.onnx_model import OnnxModel, sha256_file
+
+    from .xfeat import XFeatDense, load_xfeat
+    if network == "xfeat":
+        if xfeat_weights is None:
+            raise ValueError("the xfeat torch twin needs the XFeat weights (shared/weights/xfeat/xfeat.pt)")
+        return XFeatDense(load_xfeat(xfeat_weights)).eval(), f"XFeatDense({xfeat_weights})"
+    if checkpoint is not None:
+        from .train import load_checkpoint
+        net, _ = load_checkpoint(checkpoint)
+        want = OnnxModel(onnx_path).meta.get("source_sha256")
+        got = sha256_file(checkpoint)
+        note = "" if got == want else f" (sha256 {got[:12]} is not the model's source {str(want)[:12]})"
+        return net.eval(), f"GlobalNet from checkpoint {checkpoint}{note}"
+    return global_net_from_onnx(onnx_path), f"GlobalNet rebuilt from the initializers of {Path(onnx_path).name}"
+
+
+class TorchRunner:
+    """Runs an eager module on a NumPy input under ``torch.inference_mode``; returns NumPy outputs
+    named like the ONNX model's (``names``, in the module's output order)."""
+
+    def __init__(self, module, names):
+        import torch
+        self.torch = torch
+        self.module = module.eval()
+        self.names = list(names)
+
+    def set_threads(self, n: int) -> None:
+        if self.torch.get_num_threads() != int(n):
+            self.torch.set_num_threads(int(n))
+
+    def __call__(self, x: np.ndarray):
+        with self.torch.inference_mode():
+            out = self.module(self.torch.from_numpy(x))
+        return out
+
+    def outputs(self, x: np.ndarray) -> dict:
+        out = self(x)
+        out = out if isinstance(out, (tuple, list)) else (out,)
+        return {n: o.numpy() for n, o in zip(self.names, out)}
+
+
+def torch_runner(network: str, onnx_path, xfeat_weights=None, checkpoint=None) -> tuple[TorchRunner, str]:
+    """A ``TorchRunner`` for ``network`` whose outputs carry the names of the model at ``onnx_path``."""
+    from .xfeat import XFeatDense
+    module, what = torch_network(network, onnx_path, xfeat_weights, checkpoint)
+    names = list(XFeatDense.output_names) if network == "xfeat" else ["descriptor"]
+    return TorchRunner(module, names), what
 
 
 def pair_pose(ex, src, i0: int, gap: int = 10) -> dict:

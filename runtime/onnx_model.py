@@ -3,6 +3,10 @@
 Every model the project exports describes itself (docs/INTERFACES.md): what it is (``kind``), how
 its input is made (``input``, ``size_rule``, ``normalize``, ``depth``) and what comes out. The
 runtime configures itself from that metadata only.
+
+Two CPU backends run the same ONNX file behind the same ``run()`` contract: onnxruntime (the
+default, a dependency) and OpenVINO (optional, ``pip install 'rgbd-reloc[openvino]'``), which
+``reloc-bench models`` measured faster on these networks (docs/bench_models.md).
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ import onnxruntime as ort
 PREFIX = "rgbd_reloc."
 KINDS = ("local", "global-rgb", "global-depth")
 REQUIRED = ("kind", "name", "input", "size_rule", "outputs")
+BACKENDS = ("onnxruntime", "openvino")
 # Default file of each kind in models/; precision variants are <stem>.<precision>.onnx.
 DEFAULT_FILES = {"local": "xfeat", "xfeat": "xfeat", "global-rgb": "global-rgb",
                  "global-depth": "global-depth", "superpoint": "superpoint"}
@@ -80,12 +85,29 @@ def parse_metadata(props: dict, source: str = "model") -> dict:
 
 
 class OnnxModel:
-    """One ONNX file in an onnxruntime CPU session (``threads`` = intra-op threads, None = ort's)."""
+    """One ONNX file in a CPU inference session (``threads`` = intra-op threads, None = the
+    backend's default).
 
-    def __init__(self, path, threads: int | None = None):
+    ``backend="onnxruntime"`` (default) or ``"openvino"`` (the optional OpenVINO CPU runtime, f32
+    inference precision unless ``precision_hint`` says otherwise: OpenVINO would otherwise pick
+    bf16 on CPUs that have it). Both give the same ``.meta``, ``.input_name``, ``.input_type``,
+    ``.output_names`` and ``.run()``. The OpenVINO backend compiles the graph for each input shape
+    it is given (a few shapes are kept), so the first call at a new size is slow.
+    """
+
+    def __init__(self, path, threads: int | None = None, backend: str = "onnxruntime",
+                 precision_hint: str = "f32"):
         self.path = Path(path)
+        if backend not in BACKENDS:
+            raise ModelError(f"{self.path}: unknown backend {backend!r}; one of {', '.join(BACKENDS)}")
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: model file not found")
+        self.backend = backend
+        self.threads = int(threads) if threads else None
+        self._sha = None
+        if backend == "openvino":
+            self._init_openvino(precision_hint)
+            return
         opts = ort.SessionOptions()
         if threads:
             opts.intra_op_num_threads = int(threads)
@@ -101,7 +123,53 @@ class OnnxModel:
         self.input_name = self.session.get_inputs()[0].name
         self.input_type = self.session.get_inputs()[0].type
         self.output_names = [o.name for o in self.session.get_outputs()]
-        self._sha = None
+
+    def _init_openvino(self, precision_hint: str) -> None:
+        try:
+            import openvino as ov
+        except ImportError as e:
+            raise ModelError(f"{self.path}: backend 'openvino' needs the openvino package, which is not "
+                             f"installed: pip install 'rgbd-reloc[openvino]' (or pip install openvino)") from e
+        self._ov = ov
+        self._ov_core = ov.Core()
+        try:
+            model = self._ov_core.read_model(str(self.path))
+        except Exception as e:  # noqa: BLE001 - OpenVINO raises RuntimeError and its own types
+            raise ModelError(f"{self.path}: OpenVINO cannot read it: {e}") from e
+        try:
+            framework = model.get_rt_info()["framework"]
+            props = {k: v.astype(str) for k, v in framework.items()}
+        except Exception:  # noqa: BLE001 - no metadata at all: parse_metadata names what is missing
+            props = {}
+        self.meta = parse_metadata(props, str(self.path))
+        self._ov_model = model
+        self.input_name = model.inputs[0].get_any_name()
+        self.input_type = ("tensor(float16)" if model.inputs[0].get_element_type() == ov.Type.f16
+                           else "tensor(float)")
+        self.output_names = [o.get_any_name() for o in model.outputs]
+        self._ov_config = {"INFERENCE_PRECISION_HINT": str(precision_hint), "PERFORMANCE_HINT": "LATENCY",
+                           "NUM_STREAMS": 1}
+        if self.threads:
+            self._ov_config["INFERENCE_NUM_THREADS"] = self.threads
+        self._ov_compiled: dict = {}          # input shapes -> (infer request, output ports)
+
+    def _ov_request(self, feeds: dict):
+        key = tuple(sorted((k, tuple(v.shape)) for k, v in feeds.items()))
+        hit = self._ov_compiled.get(key)
+        if hit is None:
+            model = self._ov_model.clone()
+            try:
+                model.reshape({k: self._ov.PartialShape(list(v.shape)) for k, v in feeds.items()})
+                compiled = self._ov_core.compile_model(model, "CPU", self._ov_config)
+            except Exception as e:  # noqa: BLE001
+                raise ModelError(f"{self.path}: OpenVINO cannot compile it for input shapes "
+                                 f"{dict(key)}: {e}") from e
+            # outputs by position: compilation can rename an output (fp16 graphs end in a Convert)
+            hit = (compiled.create_infer_request(), list(compiled.outputs))
+            if len(self._ov_compiled) >= 4:
+                self._ov_compiled.pop(next(iter(self._ov_compiled)))
+            self._ov_compiled[key] = hit
+        return hit
 
     @property
     def kind(self) -> str:
@@ -122,6 +190,12 @@ class OnnxModel:
         feeds = x if isinstance(x, dict) else {self.input_name: x}
         if self.input_type == "tensor(float16)":
             feeds = {k: np.asarray(v, np.float16) for k, v in feeds.items()}
-        outs = self.session.run(self.output_names, feeds)
+        if self.backend == "openvino":
+            req, ports = self._ov_request(feeds)
+            res = req.infer(feeds)
+            # the request owns its output buffers and reuses them on the next call: copy
+            outs = [np.array(res[p]) for p in ports]
+        else:
+            outs = self.session.run(self.output_names, feeds)
         return {n: (o.astype(np.float32) if o.dtype == np.float16 else o)
                 for n, o in zip(self.output_names, outs)}
