@@ -137,7 +137,7 @@ def global_net_from_onnx(onnx_path):
                 raise ValueError(f"{onnx_path}: {conv} has a bias in the graph but neither a bias nor a BatchNorm here")
             continue
         m = modules[bn]
-        b = torch.zeros(m.num_features) if bias is None else torch.as_tensor(bias)
+        b = torch.zeros(m.num_features) if bias is None else torch.as_tensor(np.array(bias))
         with torch.no_grad():
             m.running_var.fill_(1.0 - m.eps)
             if m.affine:

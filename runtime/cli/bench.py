@@ -9,6 +9,12 @@
       median and p90 over the queries, queries/s, model and map load time, peak RSS; each
       configuration in its own process, all in one run, with ratios to the first
 
+  reloc-bench models QUERIES [--runs 30] [--limit 10] [--threads 1,0] [--backends ...]
+      each shipped network (xfeat, global-rgb, global-depth) at fp32/fp16/int8 under onnxruntime
+      and OpenVINO, the same networks in torch eager, the xfeat extractor whole and the OpenCV
+      extractors (orb, sift, asift), interleaved in one process on the same frames: median/p90,
+      ratios, parity against onnxruntime fp32, load average, optional onnxruntime profile
+
 Results are printed as a Markdown table and written as JSON (--json) for BENCHMARKS.md.
 """
 from __future__ import annotations
@@ -63,6 +69,31 @@ def cmd_latency(a) -> int:
     return 0
 
 
+def cmd_models(a) -> int:
+    from ..bench_models import bench_models, markdown
+    checkpoints = {}
+    for spec in a.torch_checkpoint or []:
+        kind, sep, path = spec.partition("=")
+        if not sep or kind not in ("global-rgb", "global-depth"):
+            print(f"--torch-checkpoint wants global-rgb=PATH or global-depth=PATH, got {spec!r}", file=sys.stderr)
+            return 2
+        checkpoints[kind] = path
+    if not Path(a.queries).exists():
+        print(f"{a.queries}: query frame folder not found", file=sys.stderr)
+        return 2
+    profile = {"auto": "auto", "all": "all", "off": False}[a.profile]
+    command = "reloc-bench models " + " ".join(a.argv) if a.argv is not None else None
+    res = bench_models(a.queries, networks=a.networks.split(","), precisions=a.precisions.split(","),
+                       threads=a.threads, backends=a.backends.split(","), runs=a.runs, limit=a.limit,
+                       max_features=a.features, warmup=a.warmup, gap_ms=a.gap_ms, xfeat_weights=a.xfeat_weights,
+                       checkpoints=checkpoints, opencv=a.opencv.split(",") if a.opencv else (),
+                       profile=profile, command=command, log=lambda s: print(s, file=sys.stderr))
+    print(markdown(res))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="reloc-bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -90,11 +121,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
     p.add_argument("--plot", default=None, help="write a PNG bar chart of the stage medians here")
     p.set_defaults(fn=cmd_latency)
+    p = sub.add_parser("models", help="each network under each backend/precision/thread count, torch eager and "
+                                      "OpenCV beside it, interleaved in one run on the same frames")
+    p.add_argument("queries", help="frame directory whose frames are the inputs (e.g. kitchen-hard/query)")
+    p.add_argument("--runs", type=int, default=30, help="interleaved rounds measured (median/p90 over them)")
+    p.add_argument("--limit", type=int, default=10, help="frames used, spread over the folder; rounds cycle through them")
+    p.add_argument("--threads", default="1,0", help="thread counts, comma-separated; 0 = all cores")
+    p.add_argument("--networks", default="xfeat,global-rgb,global-depth")
+    p.add_argument("--precisions", default="fp32,fp16,int8")
+    p.add_argument("--backends", default="onnxruntime,openvino,torch,opencv",
+                   help="subset of onnxruntime,openvino,torch,opencv (missing optional ones are skipped with a note)")
+    p.add_argument("--opencv", default="orb,sift,asift", help="OpenCV extractors (empty: none)")
+    p.add_argument("--features", type=int, default=2000, help="keypoint cap of every local extractor")
+    p.add_argument("--warmup", type=int, default=3, help="unmeasured rounds first")
+    p.add_argument("--gap-ms", type=float, default=5.0, help="pause before each timed call (lets spinning pools park)")
+    p.add_argument("--xfeat-weights", default=None, help="XFeat torch checkpoint (default ../shared/weights/xfeat/xfeat.pt)")
+    p.add_argument("--torch-checkpoint", action="append", default=None, metavar="KIND=PATH",
+                   help="a global branch's training checkpoint for its torch row (default: rebuilt from the ONNX file)")
+    p.add_argument("--profile", choices=["auto", "all", "off"], default="auto",
+                   help="onnxruntime profile per network: auto = where ORT fp32 is < 2x faster than torch eager")
+    p.add_argument("--json", default=None, help="write the whole result as JSON here")
+    p.set_defaults(fn=cmd_models)
     return ap
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     a = build_parser().parse_args(argv)
+    a.argv = argv[1:] if argv and argv[0] == "models" else None
     return a.fn(a)
 
 

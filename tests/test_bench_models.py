@@ -1,0 +1,214 @@
+"""reloc-bench models (runtime/bench_models.py) and what it rests on: the torch eager twins of the
+shipped networks (export/bench.py) and OnnxModel's OpenVINO backend, on the real models in
+models/ and real kitchen-hard query frames written by the shared protocol tool. No speed is
+asserted: only that every row is measured and that the outputs agree."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from rgbd_reloc.runtime.bench_models import NETWORKS, PRECISIONS, compute_ratios, resolve_threads
+from rgbd_reloc.runtime.onnx_model import ModelError, OnnxModel, default_model_path
+from rgbd_reloc.runtime.preprocess import prepare
+
+
+def _blocked(modules: tuple[str, ...]) -> str:
+    """Code that makes importing any of ``modules`` (or their submodules) fail in this process."""
+    return textwrap.dedent(f"""
+        import importlib.abc, sys
+        class _Block(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if any(name == m or name.startswith(m + ".") for m in {modules!r}):
+                    raise ImportError(name + " is blocked in this process")
+        sys.meta_path.insert(0, _Block())
+    """)
+
+
+def run_blocked(modules: tuple[str, ...], code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", _blocked(modules) + textwrap.dedent(code)],
+                          capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def hard_query(make_split_tool, kitchen_dir, tmp_path_factory):
+    """kitchen-hard/query (640x480 7-Scenes frames) as the protocol tool writes it."""
+    root = tmp_path_factory.mktemp("split")
+    subprocess.run([sys.executable, str(make_split_tool), "kitchen-hard", str(root / "kitchen-hard")],
+                   check=True, capture_output=True)
+    return root / "kitchen-hard" / "query"
+
+
+@pytest.fixture(scope="module")
+def frame(hard_query):
+    from rgbd_reloc.runtime.frames import open_frames
+    fr = open_frames(hard_query)[0]
+    return {"color": fr.color(), "depth": fr.depth()}
+
+
+def _input(net, model, frame):
+    return prepare(frame["depth"] if net == "global-depth" else frame["color"], model.meta)[0]
+
+
+def _has_openvino() -> bool:
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def test_models_command_measures_every_row(hard_query, xfeat_weights, tmp_path, capsys):
+    pytest.importorskip("torch")
+    from rgbd_reloc.runtime.cli.bench import main
+    out = tmp_path / "models.json"
+    assert main(["models", str(hard_query), "--runs", "2", "--limit", "2", "--warmup", "1", "--gap-ms", "0",
+                 "--threads", "1,0", "--xfeat-weights", str(xfeat_weights), "--profile", "all",
+                 "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    res = json.loads(out.read_text())
+    threads = resolve_threads("1,0")
+    assert res["threads"] == threads and len(res["frames"]) == 2 and res["input_size"] == [640, 480]
+    backends = ["onnxruntime"] + (["openvino"] if _has_openvino() else [])
+    want = {(n, "network", b, p, t) for n in NETWORKS for b in backends for p in PRECISIONS for t in threads}
+    want |= {("xfeat", "extractor", b, p, t) for b in backends for p in PRECISIONS for t in threads}
+    want |= {(n, "network", "torch", "fp32", t) for n in NETWORKS for t in threads}
+    want |= {(n, "extractor", "opencv", "-", t) for n in ("orb", "sift", "asift") for t in threads}
+    got = {(r["network"], r["stage"], r["backend"], r["precision"], r["threads"]) for r in res["rows"]}
+    assert got == want
+    for r in res["rows"]:
+        assert r["n"] == 2 and 0 < r["median_ms"] <= r["p90_ms"], r
+    for key in ("load_average_start", "load_average_end"):
+        assert len(res[key]) == 3 and all(v >= 0 for v in res[key])
+    # a ratio for every network and thread count, ORT vs torch included
+    assert {(r["network"], r["threads"]) for r in res["ratios"]} == {(n, t) for n in NETWORKS for t in threads}
+    assert all(r["ort_fp32_over_torch"] > 0 for r in res["ratios"])
+    # parity against onnxruntime fp32: torch eager and OpenVINO fp32 agree tightly
+    for net in NETWORKS:
+        assert max(res["parity"][net]["torch_eager_vs_ort_fp32"].values()) < 1e-4
+        if _has_openvino():
+            assert max(res["parity"][net]["openvino_fp32_vs_ort_fp32"].values()) < 1e-4
+    # the onnxruntime profile: convolutions are where the fp32 networks spend most of their time
+    assert {p["network"] for p in res["profile"]} == set(NETWORKS)
+    for p in res["profile"]:
+        assert p["runs"] == 20 and p["ops_ms"][0]["op"] in ("Conv", "FusedConv")
+        assert 0 < p["node_time_mean_ms"] <= 1.5 * p["model_run_median_ms"]
+    assert "| xfeat | extractor | ORT | fp32 |" in printed and "ORT fp32 vs torch" in printed
+    assert "Load average" in printed and "torch eager vs ort fp32" in printed
+
+
+@pytest.mark.parametrize("net", NETWORKS)
+def test_torch_eager_twin_matches_onnxruntime_on_a_real_frame(net, frame, xfeat_weights):
+    pytest.importorskip("torch")
+    from rgbd_reloc.export.bench import torch_runner
+    path = default_model_path(net)
+    model = OnnxModel(path, threads=1)
+    x = _input(net, model, frame)
+    runner, what = torch_runner(net, path, xfeat_weights)
+    ref, got = model.run(x), runner.outputs(x)
+    assert set(got) == set(ref)
+    for k in ref:
+        assert got[k].shape == ref[k].shape
+        assert np.abs(got[k] - ref[k]).max() < 1e-4, (net, k, what)
+    if net != "xfeat":
+        # the test can fail: the same architecture at its initial weights is far off
+        from rgbd_reloc.export.global_net import GlobalNet
+        import torch
+        torch.manual_seed(0)
+        fresh = GlobalNet(model.meta["conf"]).eval()
+        with torch.inference_mode():
+            d = fresh(torch.from_numpy(x)).numpy()
+        assert np.abs(d - ref["descriptor"]).max() > 1e-2
+
+
+def test_global_rebuild_refuses_a_graph_it_cannot_map(tmp_path):
+    pytest.importorskip("torch")
+    import onnx
+    from rgbd_reloc.export.bench import global_net_from_onnx
+    m = onnx.load(str(default_model_path("global-depth")))
+    for init in m.graph.initializer:
+        if init.name == "netvlad.centroids":
+            init.name = "renamed"
+    for node in m.graph.node:
+        node.input[:] = ["renamed" if i == "netvlad.centroids" else i for i in node.input]
+    bad = tmp_path / "bad.onnx"
+    onnx.save(m, str(bad))
+    with pytest.raises(ValueError, match="centroids"):
+        global_net_from_onnx(bad)
+
+
+@pytest.mark.skipif(not _has_openvino(), reason="openvino not installed (pip install 'rgbd-reloc[openvino]')")
+@pytest.mark.parametrize("net", NETWORKS)
+def test_openvino_backend_matches_onnxruntime(net, frame):
+    for prec, tol in (("fp32", 1e-4), ("fp16", 2e-2)):
+        path = default_model_path(net, prec)
+        a = OnnxModel(path, threads=1)
+        b = OnnxModel(path, threads=1, backend="openvino")
+        assert b.meta == a.meta and b.kind == a.kind and b.output_names == a.output_names
+        assert b.input_name == a.input_name and b.input_type == a.input_type
+        x = _input(net, a, frame)
+        ra, rb = a.run(x), b.run(x)
+        for k in ra:
+            assert rb[k].dtype == np.float32 and rb[k].shape == ra[k].shape
+            assert np.abs(ra[k] - rb[k]).max() < tol, (net, prec, k)
+        first = {k: v.copy() for k, v in rb.items()}
+        other = b.run(np.ascontiguousarray(x[..., ::-1]) if net == "xfeat" else x * 0.5)
+        for k in rb:   # the returned arrays are not the request's reused buffers
+            assert np.array_equal(rb[k], first[k])
+        assert any(not np.array_equal(other[k], first[k]) for k in rb)
+    if net == "xfeat":
+        # a second input size recompiles for that shape and still matches
+        small = np.ascontiguousarray(x[:, :, :256, :320])
+        ra, rb = a.run(small), b.run(small)
+        assert all(np.abs(ra[k] - rb[k]).max() < 2e-2 for k in ra)
+
+
+def test_openvino_backend_errors_are_clear(tmp_path):
+    with pytest.raises(ModelError, match="unknown backend"):
+        OnnxModel(default_model_path("global-depth"), backend="tensorrt")
+    r = run_blocked(("openvino",), """
+        from rgbd_reloc.runtime.onnx_model import ModelError, OnnxModel, default_model_path
+        try:
+            OnnxModel(default_model_path("global-depth"), backend="openvino")
+        except ModelError as e:
+            print("ERR", e)
+        OnnxModel(default_model_path("global-depth"))   # onnxruntime still fine
+    """)
+    assert r.returncode == 0, r.stderr
+    assert "ERR" in r.stdout and "pip install 'rgbd-reloc[openvino]'" in r.stdout and "global-depth.onnx" in r.stdout
+    if _has_openvino():
+        junk = tmp_path / "junk.onnx"
+        junk.write_bytes(b"not a model")
+        with pytest.raises(ModelError, match="junk.onnx"):
+            OnnxModel(junk, backend="openvino")
+
+
+def test_models_command_without_torch_skips_the_torch_rows(hard_query, tmp_path):
+    out = tmp_path / "r.json"
+    r = run_blocked(("torch",), f"""
+        from rgbd_reloc.runtime.cli.bench import main
+        rc = main(["models", {str(hard_query)!r}, "--runs", "1", "--limit", "1", "--warmup", "0",
+                   "--networks", "global-depth", "--precisions", "fp32", "--threads", "1",
+                   "--backends", "onnxruntime,torch,opencv", "--opencv", "orb", "--json", {str(out)!r}])
+        assert rc == 0
+        assert "torch" not in sys.modules
+    """)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert any("torch eager rows skipped" in n for n in res["notes"])
+    assert {(x["network"], x["backend"]) for x in res["rows"]} == {("global-depth", "onnxruntime"), ("orb", "opencv")}
+    assert "Note: torch eager rows skipped" in r.stdout
+
+
+def test_ratios_are_baseline_over_variant():
+    rows = [{"network": "xfeat", "stage": "network", "backend": b, "precision": p, "threads": 1, "median_ms": ms}
+            for b, p, ms in (("onnxruntime", "fp32", 20.0), ("torch", "fp32", 50.0), ("onnxruntime", "int8", 10.0),
+                             ("openvino", "fp32", 16.0))]
+    (r,) = compute_ratios(rows, [1])
+    assert r["ort_fp32_over_torch"] == 2.5 and r["ort_int8_over_ort_fp32"] == 2.0
+    assert r["openvino_over_ort_fp32"] == 1.25 and r["ort_fp16_over_ort_fp32"] is None
+    assert resolve_threads("1,0,1")[0] == 1 and len(resolve_threads("1,0,1")) <= 2
