@@ -1,8 +1,13 @@
 """End-to-end latency of the Localizer per stage, one configuration per child process, side by side.
 
-Each configuration (feature backend, threads, alpha, top-k) runs in its own Python process so that
-its thread settings and its peak resident memory are its own; the parent runs them one after the
-other on the same queries and tabulates medians, p90s and ratios.
+Each configuration (feature backend, threads, alpha, top-k, model precision) runs in its own Python
+process so that its thread settings and its peak resident memory are its own; the parent runs them
+one after the other on the same queries and tabulates medians, p90s and ratios, the map's size on
+disk and load time (also per 1000 keyframes) and the peak RSS.
+
+``memory_breakdown`` (``python -m rgbd_reloc.runtime.bench_latency memory QUERIES --map MAP``) says
+where the resident memory goes: the process's RSS after the imports, after the three ONNX sessions,
+after opening the map, after building the Localizer and after localizing the queries.
 """
 from __future__ import annotations
 
@@ -16,7 +21,27 @@ from pathlib import Path
 
 import numpy as np
 
-STAGE_ORDER = ("decode", "global_rgb", "global_depth", "retrieval", "local_features", "pose", "total")
+STAGE_ORDER = ("decode", "global_rgb", "global_depth", "retrieval", "local_features", "views", "pose", "total")
+
+
+def rss_mib() -> dict:
+    """Resident memory of this process now (MiB): total, anonymous, file-backed, and the peak so far."""
+    out = {}
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                key, _, rest = line.partition(":")
+                if key in ("VmRSS", "RssAnon", "RssFile", "VmHWM"):
+                    out[{"VmRSS": "rss", "RssAnon": "anon", "RssFile": "file", "VmHWM": "peak"}[key]] = \
+                        round(int(rest.split()[0]) / 1024.0, 1)
+    except OSError:  # not Linux: the peak is all getrusage knows
+        pass
+    out.setdefault("peak", round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1))
+    return out
+
+
+def map_disk_bytes(map_path) -> int:
+    return sum(p.stat().st_size for p in Path(map_path).iterdir() if p.is_file())
 
 
 def _percentiles(xs) -> dict:
@@ -25,7 +50,7 @@ def _percentiles(xs) -> dict:
 
 
 def run_one(queries: str, map_path: str, features: str | None, threads: int | None, alpha, topk: int,
-            limit: int, warmup: int = 3) -> dict:
+            limit: int, warmup: int = 3, precision: str | None = None) -> dict:
     """Measure one configuration in this process (called in the child)."""
     import cv2
 
@@ -34,12 +59,15 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     from .mapfile import load_map
     if threads:
         cv2.setNumThreads(int(threads))
+    rss_start = rss_mib()
     t = time.perf_counter()
     load_map(map_path)
     map_load_ms = (time.perf_counter() - t) * 1e3
     t = time.perf_counter()
-    loc = Localizer.from_map(map_path, features=features, alpha=alpha, topk=topk, threads=threads)
+    kw = {} if precision is None else {"precision": precision}
+    loc = Localizer.from_map(map_path, features=features, alpha=alpha, topk=topk, threads=threads, **kw)
     load_ms = (time.perf_counter() - t) * 1e3
+    rss_loaded = rss_mib()
     src = open_frames(queries)
     frames = [src[i] for i in np.linspace(0, len(src) - 1, min(limit, len(src))).round().astype(int)]
     stages: dict[str, list] = {}
@@ -58,12 +86,82 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
         for k, v in tm.items():
             stages.setdefault(k, []).append(v)
     total = np.asarray(stages["total"])
+    K = len(loc.map)
+    size = map_disk_bytes(map_path)
+    rss_end = rss_mib()
     return {"features": loc.extractor.name, "threads": threads, "alpha": alpha, "topk": topk,
-            "queries": len(frames), "localized": ok, "map_keyframes": len(loc.map),
+            "precision": loc.map.header.get("precision", "fp32"),
+            "queries": len(frames), "localized": ok, "map_keyframes": K,
             "map_load_ms": round(map_load_ms, 1), "localizer_load_ms": round(load_ms, 1),
+            "map_load_ms_per_1000_keyframes": round(map_load_ms * 1000.0 / max(K, 1), 1),
+            "map_bytes": size, "map_mb_per_1000_keyframes": round(size / 1e6 * 1000.0 / max(K, 1), 1),
             "queries_per_s": round(1000.0 / float(total.mean()), 2),
+            "rss_mib": {"start": rss_start, "localizer_loaded": rss_loaded, "end": rss_end},
             "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
             "stages_ms": {k: _percentiles(v) for k, v in stages.items()}}
+
+
+def memory_breakdown(queries: str, map_path: str, precision: str | None = None, limit: int = 20,
+                     threads: int | None = None, alpha="auto", topk: int = 5, view_cache: int | None = None) -> dict:
+    """Where this process's resident memory goes, stage by stage (run it in a fresh process).
+
+    Builds what ``Localizer.from_map`` builds, one piece at a time, and reads the RSS after each:
+    the imports, the three ONNX sessions, the map opened (memory-mapped), the Localizer built over
+    it (search index, keyframe views), the first query (onnxruntime's buffers) and ``limit`` queries.
+    """
+    stages = [("python + numpy", rss_mib())]
+    import cv2  # noqa: F401
+    import onnxruntime  # noqa: F401
+
+    from . import localizer as L
+    from .frames import open_frames
+    from .mapfile import check_compatible, load_map, read_header
+    stages.append(("imports (cv2, onnxruntime, runtime)", rss_mib()))
+    h = read_header(map_path)
+    kw = {} if precision is None else {"precision": precision}
+    extractor = L.make_local_extractor(h["features"]["backend"], max_features=h["features"]["max_features"],
+                                       threads=threads, **kw)
+    g_rgb, g_dep = L.make_global_descriptors(h["global"]["type"], threads=threads, **kw)
+    stages.append(("3 ONNX sessions", rss_mib()))
+    t = time.perf_counter()
+    rmap = load_map(map_path)
+    map_load_ms = (time.perf_counter() - t) * 1e3
+    check_compatible(h, map_path, {"name": extractor.name, "sha256": getattr(extractor, "sha256", None)},
+                     {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256})
+    stages.append(("map opened (load_map)", rss_mib()))
+    t = time.perf_counter()
+    lkw = {} if view_cache is None else {"view_cache": view_cache}
+    loc = L.Localizer(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, **lkw)
+    init_ms = (time.perf_counter() - t) * 1e3
+    stages.append(("Localizer built (index, views)", rss_mib()))
+    src = open_frames(queries)
+    frames = [src[i] for i in np.linspace(0, len(src) - 1, min(limit, len(src))).round().astype(int)]
+    ok = 0
+    for n, fr in enumerate(frames):
+        ok += bool(loc.localize(fr.color(), fr.depth(), src.intrinsics).ok)
+        if n == 0:
+            stages.append(("first query", rss_mib()))
+    stages.append((f"after {len(frames)} queries", rss_mib()))
+    K = len(rmap)
+    size = map_disk_bytes(map_path)
+    return {"map": str(map_path), "map_keyframes": K, "precision": rmap.header.get("precision", "fp32"),
+            "queries": len(frames), "localized": ok, "map_bytes": size,
+            "map_mb_per_1000_keyframes": round(size / 1e6 * 1000.0 / max(K, 1), 1),
+            "map_load_ms": round(map_load_ms, 1), "localizer_init_ms": round(init_ms, 1),
+            "views_cached": len(getattr(loc, "_views", getattr(loc, "views", []))),
+            "stages": [{"stage": name, **r} for name, r in stages],
+            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
+
+
+def breakdown_table(b: dict) -> str:
+    """Markdown: RSS after each stage and what the stage added."""
+    out = ["| stage | RSS MiB | + MiB | anon | file | peak |", "|---|---|---|---|---|---|"]
+    last = 0.0
+    for s in b["stages"]:
+        out.append(f"| {s['stage']} | {s.get('rss', '')} | {s.get('rss', 0) - last:+.1f} | {s.get('anon', '')} | "
+                   f"{s.get('file', '')} | {s['peak']} |")
+        last = s.get("rss", 0.0)
+    return "\n".join(out)
 
 
 def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, log=print) -> list[dict]:
@@ -72,7 +170,7 @@ def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, l
     for c in configs:
         spec = {"queries": str(queries), "map_path": str(map_for[c["features"]]), "features": c["features"],
                 "threads": c.get("threads"), "alpha": c.get("alpha", 0.5), "topk": c.get("topk", 5),
-                "limit": limit}
+                "limit": limit, "precision": c.get("precision")}
         env = dict(os.environ)
         if c.get("threads"):
             for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -86,26 +184,58 @@ def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, l
         rows.append(row)
         st = row["stages_ms"]
         log(f"  total median {st['total']['median']} ms, p90 {st['total']['p90']} ms, "
-            f"{row['localized']}/{row['queries']} localized, peak RSS {row['peak_rss_mib']} MiB")
+            f"{row['localized']}/{row['queries']} localized, peak RSS {row['peak_rss_mib']} MiB, "
+            f"map {row['map_keyframes']} keyframes, {row['map_mb_per_1000_keyframes']} MB and "
+            f"{row['map_load_ms_per_1000_keyframes']} ms to open per 1000 keyframes")
     return rows
 
 
 def stage_table(rows: list[dict]) -> str:
     """Markdown: one row per configuration, median (p90) ms per stage, and the ratio to the first."""
     stages = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in rows)]
-    head = ["features", "threads"] + stages + ["q/s", "x first", "peak RSS MiB", "localized"]
+    head = (["features", "precision", "threads"] + stages
+            + ["q/s", "x first", "peak RSS MiB", "keyframes", "map MB /1k kf", "map load ms /1k kf", "localized"])
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = rows[0]["stages_ms"]["total"]["median"] if rows else 1.0
     for r in rows:
         st = r["stages_ms"]
-        cells = [r["features"], str(r["threads"] or "all")]
+        cells = [r["features"], r.get("precision", "fp32"), str(r["threads"] or "all")]
         cells += [f"{st[s]['median']} ({st[s]['p90']})" if s in st else "" for s in stages]
         cells += [str(r["queries_per_s"]), f"{st['total']['median'] / base:.2f}", str(r["peak_rss_mib"]),
-                  f"{r['localized']}/{r['queries']}"]
+                  str(r.get("map_keyframes", "")), str(r.get("map_mb_per_1000_keyframes", "")),
+                  str(r.get("map_load_ms_per_1000_keyframes", "")), f"{r['localized']}/{r['queries']}"]
         out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)
 
 
-if __name__ == "__main__":
-    spec = json.loads(sys.argv[1])
+def _main(argv: list[str]) -> int:
+    if argv and argv[0] == "memory":
+        import argparse
+        ap = argparse.ArgumentParser(prog="python -m rgbd_reloc.runtime.bench_latency memory",
+                                     description=memory_breakdown.__doc__)
+        ap.add_argument("queries")
+        ap.add_argument("--map", required=True)
+        ap.add_argument("--precision", default=None, choices=["fp32", "fp16", "int8"])
+        ap.add_argument("--limit", type=int, default=20)
+        ap.add_argument("--threads", type=int, default=None)
+        ap.add_argument("--alpha", default="auto", type=lambda s: s if s == "auto" else float(s))
+        ap.add_argument("--topk", type=int, default=5)
+        ap.add_argument("--view-cache", type=int, default=None)
+        ap.add_argument("--json", default=None)
+        a = ap.parse_args(argv[1:])
+        b = memory_breakdown(a.queries, a.map, precision=a.precision, limit=a.limit, threads=a.threads,
+                             alpha=a.alpha, topk=a.topk, view_cache=a.view_cache)
+        print(breakdown_table(b))
+        print(f"peak RSS {b['peak_rss_mib']} MiB; map {b['map_keyframes']} keyframes, {b['map_bytes'] / 1e6:.1f} MB "
+              f"({b['map_mb_per_1000_keyframes']} MB per 1000), opened in {b['map_load_ms']} ms, Localizer "
+              f"built in {b['localizer_init_ms']} ms; {b['localized']}/{b['queries']} localized")
+        if a.json:
+            Path(a.json).write_text(json.dumps(b, indent=1) + "\n")
+        return 0
+    spec = json.loads(argv[0])
     print(json.dumps(run_one(**spec)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))

@@ -7,7 +7,9 @@
 
 Stages: global descriptors (RGB and depth) -> Net-AF retrieval (``retrieval``) of the top-k
 keyframes -> local features of the query -> ``pose.estimate_pose`` against the retrieved keyframes'
-precomputed ``KeyframeView``s (matching, 3D-3D RANSAC-Kabsch, PnP or ICP fallbacks, confidence gate).
+``KeyframeView``s (matching, 3D-3D RANSAC-Kabsch, PnP or ICP fallbacks, confidence gate). A view is
+read from the memory-mapped map when its keyframe is first retrieved and kept in a small LRU cache,
+so the resident memory does not grow with the map beyond its global descriptors (docs/bench_memory.md).
 A ``Localizer`` holds no global state; one lock makes ``localize`` safe to call from any thread
 (one call at a time).
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -22,7 +25,7 @@ import cv2
 import numpy as np
 
 from .camera import Intrinsics
-from .mapfile import MapMismatchError, RelocMap, check_compatible, load_map
+from .mapfile import PRECISIONS, MapMismatchError, RelocMap, check_compatible, load_map
 from .pose import KeyframeView, PoseConfig, estimate_pose
 from .retrieval import auto_alpha, query_stats, topk_diverse
 from .search_index import FusedIndex
@@ -34,16 +37,26 @@ GLOBAL_KINDS = ("thumbnail", "netvlad")
 # Retrieved keyframes within 10 cm and 10 degrees of a better-ranked one are passed over: on
 # kitchen-hard with thumbnail descriptors this lifts recall@5 from 76 % to 92 % (BENCHMARKS.md).
 DIVERSITY = (0.10, 10.0)
+# Keyframe views (float32 descriptors, float64 points, small depth, and the ICP target once used)
+# kept between queries, least recently used first out: about 1.7 MB each with the ICP target at
+# 2000 XFeat keypoints, so the default bound costs ~30 MB whatever the map's size.
+VIEW_CACHE = 16
 
 
 # --------------------------------------------------------------------------- model factories
 
 
-def local_model_path(name: str) -> Path | None:
+def _check_precision(precision: str) -> str:
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
+    return precision
+
+
+def local_model_path(name: str, precision: str = "fp32") -> Path | None:
     """The installed ONNX file of a learned local backend (models/), or None when it is not installed."""
     from .onnx_model import default_model_path
     try:
-        return Path(default_model_path(name))
+        return Path(default_model_path(name, _check_precision(precision)))
     except (ValueError, FileNotFoundError):
         return None
 
@@ -53,9 +66,15 @@ def default_features() -> str:
     return "xfeat" if local_model_path("xfeat") is not None else "sift"
 
 
-def make_local_extractor(name: str, max_features: int = 2000, threads: int | None = None):
-    """A ``LocalExtractor`` by backend name; each carries ``.name`` and ``.sha256`` (None for OpenCV)."""
+def make_local_extractor(name: str, max_features: int = 2000, threads: int | None = None,
+                         precision: str = "fp32"):
+    """A ``LocalExtractor`` by backend name; each carries ``.name`` and ``.sha256`` (None for OpenCV).
+
+    ``precision`` picks the shipped ONNX variant of a learned backend (models/<stem>.<precision>.onnx);
+    the OpenCV backends have no model and ignore it.
+    """
     name = name.lower()
+    _check_precision(precision)
     if name in OPENCV_BACKENDS:
         from .opencv_features import make_opencv_extractor
         ex = make_opencv_extractor(name, max_features)
@@ -66,9 +85,9 @@ def make_local_extractor(name: str, max_features: int = 2000, threads: int | Non
                 pass
         return ex
     if name in ONNX_BACKENDS:
-        path = local_model_path(name)
+        path = local_model_path(name, precision)
         if path is None:
-            raise FileNotFoundError(f"local backend {name!r}: no ONNX model installed in models/ "
+            raise FileNotFoundError(f"local backend {name!r}: no {precision} ONNX model installed in models/ "
                                     f"(reloc-export writes it); OpenCV backends need none: {', '.join(OPENCV_BACKENDS)}")
         from .local_onnx import OnnxLocalExtractor
         ex = OnnxLocalExtractor(path, top_k=max_features, threads=threads)
@@ -83,8 +102,10 @@ def make_local_extractor(name: str, max_features: int = 2000, threads: int | Non
     raise ValueError(f"unknown feature backend {name!r}; one of {', '.join(BACKENDS)}")
 
 
-def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None):
-    """The (rgb, depth) global descriptor pair: ``thumbnail`` (classical) or ``netvlad`` (ONNX models/)."""
+def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None, precision: str = "fp32"):
+    """The (rgb, depth) global descriptor pair: ``thumbnail`` (classical) or ``netvlad`` (ONNX models/,
+    the ``precision`` variant: fp32, fp16 or int8; ``thumbnail`` ignores it)."""
+    _check_precision(precision)
     if kind == "thumbnail":
         from .thumbnail import ThumbnailDepth, ThumbnailRGB
         return ThumbnailRGB(), ThumbnailDepth()
@@ -92,7 +113,8 @@ def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None)
         from .global_desc import GlobalDescriptor
         from .onnx_model import default_model_path
         # default_model_path names the missing file and how to regenerate it.
-        return tuple(GlobalDescriptor(default_model_path(k), threads=threads) for k in ("global-rgb", "global-depth"))
+        return tuple(GlobalDescriptor(default_model_path(k, precision), threads=threads)
+                     for k in ("global-rgb", "global-depth"))
     raise ValueError(f"unknown global descriptor {kind!r}; one of {', '.join(GLOBAL_KINDS)}")
 
 
@@ -152,7 +174,8 @@ class Localizer:
 
     def __init__(self, rmap: RelocMap, extractor, global_rgb, global_depth, alpha=0.5, topk: int = 5,
                  pose_config: PoseConfig | None = None, search: str = "auto",
-                 diversity: tuple[float, float] | None = DIVERSITY):
+                 diversity: tuple[float, float] | None = DIVERSITY, view_cache: int = VIEW_CACHE,
+                 precision: str | None = None):
         if not (alpha == "auto" or (isinstance(alpha, (int, float)) and 0.0 <= float(alpha) <= 1.0)):
             raise ValueError(f"alpha must be 'auto' or a number in [0, 1], got {alpha!r}")
         if int(topk) < 1:
@@ -169,41 +192,63 @@ class Localizer:
         # The pose stage pools as many candidates as are retrieved.
         self.pose_config = replace(pose_config if pose_config is not None else PoseConfig(), topk=self.topk)
         self.intrinsics = rmap.intrinsics
-        small = rmap.small_intrinsics
-        # Everything a query needs from the map is made once, here.
+        self.precision = precision or rmap.precision
+        self._small = rmap.small_intrinsics
         self.diversity = diversity
+        # Retrieval reads every keyframe's global descriptors and pose per query: these stay the
+        # map's memory-mapped float32 arrays (no copy). A keyframe's local features, points and
+        # depth are read only when it is retrieved, into a bounded cache of views (``view``).
         self._poses = np.asarray(rmap.T_wc, dtype=np.float64)
         self.index = FusedIndex(np.asarray(rmap.global_rgb), np.asarray(rmap.global_depth), backend=search)
-        self.views = []
-        for k in range(len(rmap)):
-            pts, valid = rmap.points(k)
-            self.views.append(KeyframeView(str(rmap.names[k]), np.asarray(rmap.T_wc[k]), rmap.features(k),
-                                           pts.astype(np.float64), valid.astype(bool), rmap.depth_m(k), small))
+        self.view_cache = max(int(view_cache), self.topk)
+        self._views: OrderedDict[int, KeyframeView] = OrderedDict()
         self._lock = threading.Lock()
+
+    def view(self, k: int) -> KeyframeView:
+        """Keyframe k's ``KeyframeView``, read from the map on first use and kept in the LRU cache
+        (with its ``cache``, the ICP target) until ``view_cache`` more recent ones push it out."""
+        k = int(k)
+        v = self._views.get(k)
+        if v is not None:
+            self._views.move_to_end(k)
+            return v
+        m = self.map
+        pts, valid = m.points(k)
+        v = KeyframeView(str(m.names[k]), np.array(m.T_wc[k], dtype=np.float64), m.features(k),
+                         pts.astype(np.float64), valid.astype(bool), m.depth_m(k), self._small)
+        self._views[k] = v
+        while len(self._views) > self.view_cache:
+            self._views.popitem(last=False)
+        return v
 
     @classmethod
     def from_map(cls, map_path, features: str | None = None, alpha=0.5, topk: int = 5, threads: int | None = None,
                  pose_config: PoseConfig | None = None, max_features: int | None = None,
-                 search: str = "auto", diversity: tuple[float, float] | None = DIVERSITY) -> "Localizer":
+                 search: str = "auto", diversity: tuple[float, float] | None = DIVERSITY,
+                 precision: str | None = None, view_cache: int = VIEW_CACHE) -> "Localizer":
         """Load a map and the models it was built with; refuse it if the installed models differ.
 
         ``features`` must name the backend the map was built with (None: take the map's).
+        ``precision`` (fp32, fp16, int8) picks the shipped ONNX variants; None takes the map's
+        (its header's ``precision``); another than the map was built with is refused.
         ``diversity`` = (metres, degrees): retrieved keyframes closer than this to a better-ranked
         one are passed over (``retrieval.topk_diverse``); None keeps the plain top-k.
         """
         rmap = load_map(map_path)
         h = rmap.header
+        precision = _check_precision(precision or rmap.precision)
         backend = h["features"]["backend"]
         if features is not None and features.lower() != backend:
             raise MapMismatchError(f"{map_path}: map built with {backend!r} features, asked for {features!r}; "
                                    f"rebuild it with reloc-map build --features {features}")
         extractor = make_local_extractor(backend, max_features=max_features or h["features"]["max_features"],
-                                         threads=threads)
-        g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=threads)
+                                         threads=threads, precision=precision)
+        g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=threads, precision=precision)
         check_compatible(h, map_path, {"name": extractor.name, "sha256": getattr(extractor, "sha256", None)},
-                         {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256})
+                         {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256},
+                         precision=precision)
         return cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search,
-                   diversity=diversity)
+                   diversity=diversity, view_cache=view_cache, precision=precision)
 
     # ----------------------------------------------------------------- per frame
 
@@ -279,7 +324,10 @@ class Localizer:
             feats = self.extractor(color)
             tm["local_features"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
-            est = estimate_pose(feats, depth, intr, [self.views[i] for i in idx], self.pose_config)
+            views = [self.view(i) for i in idx]
+            tm["views"] = (time.perf_counter() - t) * 1e3
+            t = time.perf_counter()
+            est = estimate_pose(feats, depth, intr, views, self.pose_config)
             tm["pose"] = (time.perf_counter() - t) * 1e3
             for k, v in (getattr(est, "timings", None) or {}).items():
                 tm[f"pose.{k}"] = float(v)
@@ -288,7 +336,7 @@ class Localizer:
             return LocalizationResult(
                 ok=ok, status="ok" if ok else "not_localized", reason="" if ok else (est.reason or "rejected"),
                 pose=np.asarray(est.T_wc) if ok else None, confidence=float(est.confidence or 0.0),
-                inliers=_count(est.inliers), retrieved=[self.views[i].name for i in idx], timings=tm,
+                inliers=_count(est.inliers), retrieved=[v.name for v in views], timings=tm,
                 alpha=a, method=str(getattr(est, "method", "")), num_correspondences=int(
                     getattr(est, "num_correspondences", 0) or 0),
                 retrieval_distances=[float(x) for x in dist], query_stats=stats)

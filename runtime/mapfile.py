@@ -20,11 +20,18 @@ Layout of a map folder (format ``rgbd-reloc-map/1``)::
     color_small.npy      (K, h, w, 3) uint8 BGR (for match pictures)
 
 Every array is read with ``allow_pickle=False`` (memory-mapped), and ``load_map`` checks the
-format, the shapes and the counts, naming the file at fault.
+format, the shapes and the counts, naming the file at fault. Opening a map reads no array data:
+the per-keypoint rows of one keyframe are read from the files when that keyframe is asked for
+(``features(k)``, ``points(k)``, ``depth_m(k)``), through plain reads rather than the memory map,
+so that a long run over a large map does not keep every keyframe it ever touched resident.
+
+The header's ``precision`` (fp32, fp16, int8) names the precision of the ONNX models the map was
+built with (models/<stem>.<precision>.onnx); the sha256 of each model is in the header too.
 """
 from __future__ import annotations
 
 import json
+import mmap
 import os
 import shutil
 import time
@@ -40,6 +47,7 @@ from .geometry import lift_keypoints, rotation_error_deg, transform, translation
 
 MAP_FORMAT = "rgbd-reloc-map/1"
 SMALL_W, SMALL_H = 160, 120
+PRECISIONS = ("fp32", "fp16", "int8")
 ARRAYS = ("names", "timestamps", "T_wc", "global_rgb", "global_depth", "kp_offsets", "keypoints",
           "descriptors", "scores", "points_w", "valid", "depth_small", "color_small")
 
@@ -87,20 +95,51 @@ class RelocMap:
             self._index.update({str(n): i for i, n in enumerate(self.names)})
         return self._index[name]
 
+    @property
+    def precision(self) -> str:
+        """Precision of the ONNX models the map was built with (maps from before it was recorded: fp32)."""
+        return str(self.header.get("precision") or "fp32")
+
     def features(self, k: int) -> Features:
         """Keyframe k's features; float descriptors come back as float32 (stored as float16)."""
         a, b = int(self.kp_offsets[k]), int(self.kp_offsets[k + 1])
-        desc = np.asarray(self.descriptors[a:b])
+        desc = read_rows(self.descriptors, a, b)
         if desc.dtype != np.uint8:
             desc = desc.astype(np.float32)
-        return Features(np.asarray(self.keypoints[a:b]), desc, np.asarray(self.scores[a:b]))
+        return Features(read_rows(self.keypoints, a, b), desc, read_rows(self.scores, a, b))
 
     def points(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         a, b = int(self.kp_offsets[k]), int(self.kp_offsets[k + 1])
-        return np.asarray(self.points_w[a:b]), np.asarray(self.valid[a:b])
+        return read_rows(self.points_w, a, b), read_rows(self.valid, a, b)
 
     def depth_m(self, k: int) -> np.ndarray:
-        return np.asarray(self.depth_small[k], dtype=np.float32) / 1000.0
+        return read_rows(self.depth_small, k, k + 1)[0].astype(np.float32) / 1000.0
+
+
+def read_rows(arr: np.ndarray, a: int, b: int) -> np.ndarray:
+    """Rows ``a:b`` of an array (read-only when read from a file).
+
+    For an array that is a whole memory-mapped ``.npy`` file the rows are read from the file with
+    one ``pread`` instead of through the mapping: the bytes land in a private buffer that is freed
+    with the array, and the file's pages stay in the page cache without counting as this process's
+    resident memory. Any other array is sliced.
+    """
+    if (isinstance(arr, np.memmap) and isinstance(arr.base, mmap.mmap) and arr.filename
+            and arr.flags.c_contiguous and hasattr(os, "pread")):
+        a, b = max(0, int(a)), min(len(arr), int(b))
+        if b <= a:
+            return np.asarray(arr[a:a])
+        row = arr.dtype.itemsize * int(np.prod(arr.shape[1:], dtype=np.int64))
+        n = (b - a) * row
+        fd = os.open(arr.filename, os.O_RDONLY)
+        try:
+            buf = os.pread(fd, n, int(arr.offset) + a * row)
+        finally:
+            os.close(fd)
+        if len(buf) != n:
+            raise MapFormatError(f"{arr.filename}: truncated (rows {a}:{b} need {n} bytes, read {len(buf)})")
+        return np.frombuffer(buf, dtype=arr.dtype).reshape((b - a,) + arr.shape[1:])
+    return np.asarray(arr[a:b])
 
 
 # --------------------------------------------------------------------------- small images
@@ -218,9 +257,15 @@ def load_map(path, mmap: bool = True) -> RelocMap:
 
 
 def check_compatible(header: dict, map_path, features: dict | None, global_rgb: dict | None,
-                     global_depth: dict | None) -> None:
-    """Refuse a map built with other models: compare backend names and sha256 against the runtime's."""
+                     global_depth: dict | None, precision: str | None = None) -> None:
+    """Refuse a map built with other models: compare backend names and sha256 against the runtime's.
+
+    ``precision`` is the runtime's model precision; when the models differ and the map was built
+    at another precision (its header says so, or its sha256 is that of a shipped variant), the
+    message says which ``--precision`` opens the map.
+    """
     problems = []
+    mismatched = []
     for role, have in (("features", features), ("global rgb", global_rgb), ("global depth", global_depth)):
         if have is None:
             continue
@@ -230,9 +275,35 @@ def check_compatible(header: dict, map_path, features: dict | None, global_rgb: 
         elif want.get("sha256") != have.get("sha256"):
             problems.append(f"{role} {want.get('name')!r}: map built with sha256 {str(want.get('sha256'))[:12]}..., "
                             f"runtime's model is {str(have.get('sha256'))[:12]}...")
+            mismatched.append((role, want.get("sha256")))
     if problems:
+        hint = " Rebuild it with reloc-map build."
+        built = _built_precision(header, mismatched)
+        if built is not None and built != (precision or "fp32"):
+            hint = (f" The map was built with the {built} models and this runtime loaded the "
+                    f"{precision or 'fp32'} ones: open it with --precision {built} (Localizer.from_map(..., "
+                    f"precision={built!r})), or rebuild it with reloc-map build --precision {precision or 'fp32'}.")
         raise MapMismatchError(f"{map_path}: this map was built with other models than this runtime uses — "
-                               + "; ".join(problems) + ". Rebuild it with reloc-map build.")
+                               + "; ".join(problems) + "." + hint)
+
+
+def _built_precision(header: dict, mismatched: list) -> str | None:
+    """The precision a map was built at: its header's, else the shipped variant whose sha256 it names."""
+    if header.get("precision"):
+        return str(header["precision"])
+    if not mismatched:
+        return None
+    from .onnx_model import default_model_path, sha256_file
+    kinds = {"features": header["features"].get("backend"), "global rgb": "global-rgb",
+             "global depth": "global-depth"}
+    for role, sha in mismatched:
+        for prec in PRECISIONS:
+            try:
+                if sha256_file(default_model_path(kinds[role], prec)) == sha:
+                    return prec
+            except (FileNotFoundError, ValueError):
+                continue
+    return None
 
 
 # --------------------------------------------------------------------------- building
@@ -254,11 +325,12 @@ def select_keyframes(poses: list[np.ndarray], motion_m: float | None, motion_deg
 def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail", max_features: int = 2000,
               keyframe_motion: tuple[float, float] | None = None, calibrate: bool = True,
               calib_frames: int = 40, seed: int = 0, threads: int | None = None, skip_unposed: bool = False,
-              progress=None, log=None) -> Path:
+              progress=None, log=None, precision: str = "fp32") -> Path:
     """Build a map folder from a frame directory (or an open FrameSource) with camera-to-world poses.
 
     ``features`` names the local backend (xfeat, superpoint, sift, asift, orb), ``global_desc`` the
-    global descriptors (``thumbnail`` or ``netvlad``: the ONNX models in models/). With
+    global descriptors (``thumbnail`` or ``netvlad``: the ONNX models in models/), ``precision``
+    which of the shipped ONNX variants they use (fp32, fp16, int8; recorded in the header). With
     ``calibrate``, ``calib_frames`` keyframes (seeded choice) are degraded (``retrieval.degraded_copies``)
     to fit the auto-alpha table stored in the header.
     """
@@ -278,8 +350,10 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
     motion = keyframe_motion or (None, None)
     keep = select_keyframes([f.pose for f in posed], motion[0], motion[1])
     kfs = [posed[i] for i in keep]
-    extractor = make_local_extractor(features, max_features=max_features, threads=threads)
-    g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads)
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
+    extractor = make_local_extractor(features, max_features=max_features, threads=threads, precision=precision)
+    g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads, precision=precision)
     intr = src.intrinsics
     sw, sh = SMALL_W, SMALL_H
     small_intr = intr.scaled(sw, sh)
@@ -353,9 +427,11 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         "keyframe_selection": {"motion_m": motion[0], "motion_deg": motion[1]},
         "intrinsics": intr.to_dict(),
         "depth_scale": float(src.depth_scale),
+        "precision": precision,
         "features": {"name": extractor.name, "backend": features, "max_features": int(max_features),
                      "dim": dim, "binary": bool(desc_dtype == np.uint8),
-                     "sha256": getattr(extractor, "sha256", None), "keypoints": int(offsets[-1]),
+                     "sha256": getattr(extractor, "sha256", None), "precision": _model_precision(extractor),
+                     "keypoints": int(offsets[-1]),
                      "valid_points": int(arrays["valid"].sum())},
         "global": {"type": global_desc, "rgb": _describe_global(g_rgb), "depth": _describe_global(g_dep)},
         "models": {"global-rgb": g_rgb.sha256, "global-depth": g_dep.sha256,
@@ -376,5 +452,12 @@ def _json_safe(x):
     return None if x is None else json.loads(json.dumps(x, default=str))
 
 
+def _model_precision(x) -> str | None:
+    """The precision an ONNX-backed extractor's model says it was exported at (None: no ONNX model)."""
+    meta = getattr(getattr(x, "model", None), "meta", None) or {}
+    p = (meta.get("export") or {}).get("precision") if isinstance(meta, dict) else None
+    return None if p is None else str(p)
+
+
 def _describe_global(g) -> dict:
-    return {"name": g.name, "kind": g.kind, "dim": int(g.dim), "sha256": g.sha256}
+    return {"name": g.name, "kind": g.kind, "dim": int(g.dim), "sha256": g.sha256, "precision": _model_precision(g)}

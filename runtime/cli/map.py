@@ -2,11 +2,14 @@
 
   reloc-map build FRAMES --out MAP [--features xfeat|superpoint|sift|asift|orb] [--global thumbnail|netvlad]
                                    [--keyframe-motion METRES,DEGREES] [--max-features N]
+                                   [--precision fp32|fp16|int8]
   reloc-map info MAP
 
 FRAMES is any readable frame directory (native, TUM RGB-D, 7-Scenes) whose frames carry
 camera-to-world poses. The map folder holds the global descriptors (RGB and depth), the local
 features and their world-frame 3D points of every keyframe, and the auto-alpha calibration.
+--precision picks the shipped ONNX variants (models/<stem>.<precision>.onnx) the map is built with;
+the header records it, and reloc-run opens the map with the same ones.
 """
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ import numpy as np
 
 from ..frames import FrameFormatError, open_frames
 from ..localizer import BACKENDS, GLOBAL_KINDS, default_features, default_global
-from ..mapfile import MapFormatError, build_map, load_map
+from ..mapfile import PRECISIONS, MapFormatError, build_map, load_map
 from .common import progress
 
 
@@ -43,9 +46,9 @@ def cmd_build(a) -> int:
     out = build_map(frames, a.out, features=features, global_desc=gkind, max_features=a.max_features,
                     keyframe_motion=a.keyframe_motion, calibrate=not a.no_calibrate, calib_frames=a.calib_frames,
                     seed=a.seed, threads=a.threads, skip_unposed=a.skip_unposed, progress=progress,
-                    log=lambda m: print(m, file=sys.stderr))
+                    log=lambda m: print(m, file=sys.stderr), precision=a.precision)
     m = load_map(out)
-    print(f"wrote {out}: {len(m)} keyframes, features {features}, global {gkind}, "
+    print(f"wrote {out}: {len(m)} keyframes, features {features}, global {gkind}, models {a.precision}, "
           f"{m.header['features']['keypoints']} keypoints ({m.header['features']['valid_points']} with depth), "
           f"{m.header['build_seconds']:.1f} s")
     return 0
@@ -60,6 +63,7 @@ def describe(m) -> str:
              f"  resolution      {intr['width']}x{intr['height']}  fx={intr['fx']:g} fy={intr['fy']:g} "
              f"cx={intr['cx']:g} cy={intr['cy']:g}",
              f"  depth scale     {h['depth_scale']:g} units per metre",
+             f"  precision       {m.precision}" + ("" if h.get("precision") else " (not recorded: built before it was)"),
              f"  features        {f['backend']} ({f['name']}), dim {f['dim']}{' binary' if f['binary'] else ''}, "
              f"{f['keypoints']} keypoints, {f['valid_points']} with depth, max {f['max_features']}"
              + (f", sha256 {f['sha256'][:16]}" if f.get("sha256") else "")]
@@ -99,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--global", dest="global_desc", choices=GLOBAL_KINDS, default=None,
                    help="global descriptors (default: netvlad when its ONNX models are installed, else thumbnail)")
     p.add_argument("--max-features", type=int, default=2000, help="keypoints per keyframe (default 2000)")
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                   help="ONNX model variants to build with: models/<stem>.<precision>.onnx (default fp32)")
     p.add_argument("--keyframe-motion", type=parse_motion, default=None, metavar="METRES,DEGREES",
                    help="keep a frame only when it moved this far or turned this much from the last kept one "
                         "(default: keep every frame)")

@@ -1,6 +1,7 @@
 """reloc-run: relocalize every frame of a query directory in a map, and score it when it has ground truth.
 
   reloc-run QUERIES --map MAP_OR_FRAMES [--out DIR] [--features NAME] [--alpha 0.5|auto] [--topk 5]
+                                       [--precision fp32|fp16|int8]
   reloc-run --demo                 the embedded demo scene: build its map, localize its queries, print the table
   reloc-run --live --map MAP       an OAK camera (depthai), frame by frame
 
@@ -25,7 +26,7 @@ import numpy as np
 from ..frames import FrameFormatError, open_frames
 from ..geometry import tum_line
 from ..localizer import BACKENDS, DIVERSITY, GLOBAL_KINDS, Localizer, default_features, default_global
-from ..mapfile import MapFormatError, MapMismatchError, build_map, read_header
+from ..mapfile import PRECISIONS, MapFormatError, MapMismatchError, build_map, read_header
 from ..metrics import evaluate, format_table
 from ..pose import PoseConfig
 from .common import progress
@@ -54,24 +55,28 @@ def _fingerprint(root: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def _models_tag(features: str, global_desc: str) -> str:
-    """Short hash of the installed ONNX models a map of these settings is built with, so that a
-    cached map is rebuilt, not refused, after the models change."""
+def _models_tag(features: str, global_desc: str, precision: str = "fp32") -> str:
+    """Short hash of the installed ONNX models (of this precision) a map of these settings is built
+    with, so that a cached map is rebuilt, not refused, after the models change."""
     from ..onnx_model import default_model_path, sha256_file
     kinds = ([features] if features in ("xfeat", "superpoint") else []) + \
         (["global-rgb", "global-depth"] if global_desc == "netvlad" else [])
     h = hashlib.sha256()
     for kind in kinds:
         try:
-            h.update(sha256_file(default_model_path(kind)).encode())
+            h.update(sha256_file(default_model_path(kind, precision)).encode())
         except (FileNotFoundError, ValueError):
             h.update(b"missing")
     return h.hexdigest()[:8]
 
 
 def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_dir: Path,
-                max_features: int = 2000, threads: int | None = None, log=print) -> Path:
-    """A map folder as it is, or a frame directory built into a cached map (reused when already built)."""
+                max_features: int = 2000, threads: int | None = None, log=print,
+                precision: str | None = None) -> Path:
+    """A map folder as it is, or a frame directory built into a cached map (reused when already built).
+
+    A map is built with the ``precision`` ONNX variants (None: fp32); the cache key names the
+    precision and hashes those models, so each precision has its own cached map."""
     p = Path(map_arg)
     if (p / "header.json").is_file():
         return p
@@ -80,7 +85,11 @@ def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_di
     open_frames(p)  # reports a malformed frame directory with the file at fault
     features = features or default_features()
     global_desc = global_desc or default_global()
-    key = f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{_models_tag(features, global_desc)}"
+    precision = precision or "fp32"
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
+    key = (f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{precision}-"
+           f"{_models_tag(features, global_desc, precision)}")
     out = Path(cache_dir) / key
     if (out / "header.json").is_file():
         try:
@@ -89,10 +98,10 @@ def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_di
             return out
         except MapFormatError:
             pass
-    log(f"map: building {out} from {p} ({features}, {global_desc}); done once, then cached")
+    log(f"map: building {out} from {p} ({features}, {global_desc}, {precision}); done once, then cached")
     out.parent.mkdir(parents=True, exist_ok=True)
     return build_map(p, out, features=features, global_desc=global_desc, max_features=max_features,
-                     threads=threads, progress=progress, log=log)
+                     threads=threads, progress=progress, log=log, precision=precision)
 
 
 def _read_results(path: Path) -> list[dict]:
@@ -117,26 +126,29 @@ def _read_results(path: Path) -> list[dict]:
 def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="0.5", topk: int = 5,
                 threads: int | None = None, viz_dir=None, limit: int | None = None,
                 global_desc: str | None = None, cache_dir=None, refine: str | None = None,
-                tum_camera: str | None = None, diversity=DIVERSITY, log=print) -> dict:
-    """Localize every query frame, writing results as they come; returns the summary (with metrics if GT)."""
+                tum_camera: str | None = None, diversity=DIVERSITY, log=print, precision: str | None = None) -> dict:
+    """Localize every query frame, writing results as they come; returns the summary (with metrics if GT).
+
+    ``precision`` (fp32, fp16, int8; None: the map's) picks the ONNX model variants."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     src = open_frames(queries, tum_camera=tum_camera)
     mpath = resolve_map(map_path, features, global_desc, Path(cache_dir or default_cache_dir()), threads=threads,
-                        log=log)
+                        log=log, precision=precision)
     a = alpha if alpha == "auto" else float(alpha)
     t_load = time.perf_counter()
     conf = PoseConfig() if refine is None else PoseConfig(refine=refine)
     loc = Localizer.from_map(mpath, features=features, alpha=a, topk=topk, threads=threads, pose_config=conf,
-                             diversity=diversity)
+                             diversity=diversity, precision=precision)
     load_ms = (time.perf_counter() - t_load) * 1e3
     settings = {"format": RUN_FORMAT, "queries": str(Path(queries).resolve()), "map": str(Path(mpath).resolve()),
                 "features": loc.map.header["features"]["backend"], "global": loc.map.header["global"]["type"],
-                "alpha": a, "topk": int(topk), "refine": conf.refine,
+                "precision": loc.precision, "alpha": a, "topk": int(topk), "refine": conf.refine,
                 "diversity": None if diversity is None else [float(x) for x in diversity]}
     run_json = out / "run.json"
     if run_json.is_file():
         old = json.loads(run_json.read_text())
+        old.setdefault("precision", "fp32")  # run folders from before the precision was recorded
         if old != settings:
             diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
             raise ValueError(f"{out}: holds the results of another run ({diff}); choose another --out")
@@ -242,6 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "else thumbnail)")
     ap.add_argument("--alpha", default="0.5", help="Net-AF weight of RGB in [0, 1], or 'auto' (default 0.5)")
     ap.add_argument("--topk", type=int, default=5, help="keyframes retrieved per query (default 5)")
+    ap.add_argument("--precision", choices=PRECISIONS, default=None,
+                    help="ONNX model variants (models/<stem>.<precision>.onnx); must be the map's "
+                         "(default: the map's; fp32 when a map is built from frames)")
     ap.add_argument("--refine", choices=["none", "pnp", "icp", "pnp+icp"], default=None,
                     help="pose refinement after RANSAC (default: the pose stage's, PoseConfig.refine)")
     ap.add_argument("--diversity", default=",".join(f"{x:g}" for x in DIVERSITY), metavar="METRES,DEGREES|none",
@@ -303,9 +318,10 @@ def main(argv=None) -> int:
                     print(f"reloc-run: error: {e}", file=sys.stderr)
                     return 2
             mpath = resolve_map(a.map, a.features, a.global_desc, Path(a.cache_dir or default_cache_dir()),
-                                threads=a.threads, log=log)
+                                threads=a.threads, log=log, precision=a.precision)
             return int(run_live(mpath, out_dir=a.out, record_dir=a.record, replay=a.replay, max_frames=a.limit,
-                                features=a.features, alpha=alpha, topk=a.topk, threads=a.threads) or 0)
+                                features=a.features, alpha=alpha, topk=a.topk, threads=a.threads,
+                                precision=a.precision) or 0)
         if a.demo:
             from ..demo import demo_dir
             root = Path(demo_dir())
@@ -319,7 +335,8 @@ def main(argv=None) -> int:
         s = run_queries(queries, map_arg, out, features=a.features, alpha=a.alpha, topk=a.topk, threads=a.threads,
                         viz_dir=a.viz, limit=a.limit, global_desc=a.global_desc, cache_dir=a.cache_dir,
                         refine=None if a.refine is None else ("" if a.refine == "none" else a.refine),
-                        tum_camera=a.tum_camera, diversity=_parse_diversity(a.diversity), log=log)
+                        tum_camera=a.tum_camera, diversity=_parse_diversity(a.diversity), log=log,
+                        precision=a.precision)
     except (FrameFormatError, MapFormatError, MapMismatchError, ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"reloc-run: error: {e}", file=sys.stderr)
         return 2
@@ -328,7 +345,8 @@ def main(argv=None) -> int:
     if t:
         print(f"time per frame: median {t['median']:.0f} ms, mean {t['mean']:.0f} ms")
     if "metrics" in s:
-        label = f"{Path(queries).resolve().parent.name}/{Path(queries).name} {s['features']} alpha={s['alpha']}"
+        label = (f"{Path(queries).resolve().parent.name}/{Path(queries).name} {s['features']} {s['precision']} "
+                 f"alpha={s['alpha']}")
         print(format_table([(label, s["metrics"])]))
     return 0
 
