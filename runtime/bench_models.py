@@ -4,7 +4,9 @@ One run, one process, the same real frames for everything:
 
 - each network (``xfeat``, ``global-rgb``, ``global-depth``) as ``models/<stem>.onnx``,
   ``<stem>.fp16.onnx`` and ``<stem>.int8.onnx`` under onnxruntime and, when it is installed,
-  OpenVINO's CPU runtime (f32 inference precision, the same ``OnnxModel.run`` contract);
+  OpenVINO's CPU runtime (f32 inference precision, the same ``OnnxModel.run`` contract), and the
+  fp32 files once more under OpenVINO's bf16 precision hint (``openvino-bf16``: what OpenVINO
+  picks by itself on CPUs with bf16 support; not f32 parity);
 - ``xfeat`` also as the whole extractor (preprocessing + network + NumPy post-processing);
 - PyTorch eager running the same networks on the same input tensors (``rgbd_reloc.export.bench``,
   imported only here, inside a function: the runtime itself never needs torch; without torch
@@ -37,15 +39,16 @@ import numpy as np
 NETWORKS = ("xfeat", "global-rgb", "global-depth")
 PRECISIONS = ("fp32", "fp16", "int8")
 OPENCV = ("orb", "sift", "asift")
-BACKENDS = ("onnxruntime", "openvino", "torch", "opencv")
-LABEL = {"onnxruntime": "ORT", "openvino": "OpenVINO", "torch": "torch eager", "opencv": "OpenCV"}
+BACKENDS = ("onnxruntime", "openvino", "openvino-bf16", "torch", "opencv")
+LABEL = {"onnxruntime": "ORT", "openvino": "OpenVINO", "openvino-bf16": "OpenVINO bf16 hint",
+         "torch": "torch eager", "opencv": "OpenCV"}
 
 
 @dataclass
 class Variant:
     network: str          # xfeat | global-rgb | global-depth | orb | sift | asift
     stage: str            # "network" (the network alone) | "extractor" (image -> Features)
-    backend: str          # onnxruntime | openvino | torch | opencv
+    backend: str          # onnxruntime | openvino | openvino-bf16 | torch | opencv
     precision: str        # fp32 | fp16 | int8 | "-" (OpenCV)
     threads: int
     call: Callable[[int], object]      # frame index -> output; this is what is timed
@@ -143,10 +146,10 @@ def build_variants(frames, networks=NETWORKS, precisions=PRECISIONS, threads=(1,
     colors = [f["color"] for f in frames]
     variants: list[Variant] = []
     notes: list[str] = []
-    onnx_backends = [b for b in ("onnxruntime", "openvino") if b in backends]
-    if "openvino" in onnx_backends and _openvino_version() is None:
+    onnx_backends = [b for b in ("onnxruntime", "openvino", "openvino-bf16") if b in backends]
+    if any(b.startswith("openvino") for b in onnx_backends) and _openvino_version() is None:
         notes.append("OpenVINO rows skipped: the openvino package is not installed (pip install 'rgbd-reloc[openvino]')")
-        onnx_backends.remove("openvino")
+        onnx_backends = [b for b in onnx_backends if not b.startswith("openvino")]
     inputs, ref_models, files = {}, {}, {}
     for net in networks:
         ref = OnnxModel(model_path(net, "fp32"), threads=threads[0])
@@ -159,7 +162,12 @@ def build_variants(frames, networks=NETWORKS, precisions=PRECISIONS, threads=(1,
             files[f"{net}/{prec}"] = path.name
             for t in threads:
                 for be in onnx_backends:
-                    m = OnnxModel(path, threads=t, backend=be)
+                    if be == "openvino-bf16":
+                        if prec != "fp32":
+                            continue
+                        m = OnnxModel(path, threads=t, backend="openvino", precision_hint="bf16")
+                    else:
+                        m = OnnxModel(path, threads=t, backend=be)
                     for k in ("input", "size_rule", "normalize", "depth"):
                         if m.meta.get(k) != ref.meta.get(k):
                             raise ValueError(f"{path}: preprocessing metadata {k!r} differs from the fp32 model's")
@@ -316,6 +324,7 @@ def compute_ratios(rows: list[dict], threads) -> list[dict]:
             r = {"network": net, "threads": t,
                  "ort_fp32_over_torch": ratio(torch_, ort32),
                  "openvino_fp32_over_torch": ratio(torch_, ov32),
+                 "openvino_bf16_over_ort_fp32": ratio(ort32, (net, "network", "openvino-bf16", "fp32", t)),
                  "ort_fp16_over_ort_fp32": ratio(ort32, (net, "network", "onnxruntime", "fp16", t)),
                  "ort_int8_over_ort_fp32": ratio(ort32, (net, "network", "onnxruntime", "int8", t))}
             for p in PRECISIONS:
@@ -428,6 +437,7 @@ def markdown(res: dict) -> str:
                 ("ort_fp16_over_ort_fp32", "ORT fp16 vs fp32"), ("ort_int8_over_ort_fp32", "ORT int8 vs fp32"),
                 ("openvino_over_ort_fp32", "OpenVINO vs ORT fp32"), ("openvino_over_ort_fp16", "OpenVINO vs ORT fp16"),
                 ("openvino_over_ort_int8", "OpenVINO vs ORT int8"),
+                ("openvino_bf16_over_ort_fp32", "OpenVINO bf16 hint vs ORT fp32"),
                 ("extractor_openvino_over_ort_fp32", "xfeat extractor OpenVINO vs ORT fp32")]
         cols = [c for c in cols if any(r.get(c[0]) is not None for r in res["ratios"])]
         lines.append("Speed-ups (median of the baseline / median of the variant; > 1: the first-named is faster):")

@@ -76,6 +76,9 @@ def test_models_command_measures_every_row(hard_query, xfeat_weights, tmp_path, 
     backends = ["onnxruntime"] + (["openvino"] if _has_openvino() else [])
     want = {(n, "network", b, p, t) for n in NETWORKS for b in backends for p in PRECISIONS for t in threads}
     want |= {("xfeat", "extractor", b, p, t) for b in backends for p in PRECISIONS for t in threads}
+    if _has_openvino():
+        want |= {(n, s, "openvino-bf16", "fp32", t) for n, s in [(n, "network") for n in NETWORKS]
+                 + [("xfeat", "extractor")] for t in threads}
     want |= {(n, "network", "torch", "fp32", t) for n in NETWORKS for t in threads}
     want |= {(n, "extractor", "opencv", "-", t) for n in ("orb", "sift", "asift") for t in threads}
     got = {(r["network"], r["stage"], r["backend"], r["precision"], r["threads"]) for r in res["rows"]}

@@ -129,8 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", default="1,0", help="thread counts, comma-separated; 0 = all cores")
     p.add_argument("--networks", default="xfeat,global-rgb,global-depth")
     p.add_argument("--precisions", default="fp32,fp16,int8")
-    p.add_argument("--backends", default="onnxruntime,openvino,torch,opencv",
-                   help="subset of onnxruntime,openvino,torch,opencv (missing optional ones are skipped with a note)")
+    p.add_argument("--backends", default="onnxruntime,openvino,openvino-bf16,torch,opencv",
+                   help="subset of onnxruntime,openvino,openvino-bf16,torch,opencv (openvino-bf16: the fp32 files "
+                        "under OpenVINO's bf16 precision hint; missing optional ones are skipped with a note)")
     p.add_argument("--opencv", default="orb,sift,asift", help="OpenCV extractors (empty: none)")
     p.add_argument("--features", type=int, default=2000, help="keypoint cap of every local extractor")
     p.add_argument("--warmup", type=int, default=3, help="unmeasured rounds first")
