@@ -216,6 +216,26 @@ class TorchRunner:
         return {n: o.numpy() for n, o in zip(self.names, out)}
 
 
+def profile_torch(runner: TorchRunner, x: np.ndarray, threads: int, runs: int = 20, warmup: int = 3) -> dict:
+    """torch.profiler on the eager twin: mean ms per run by aten operator (self CPU time), the
+    counterpart of the onnxruntime profile in ``reloc-bench models``."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+    runner.set_threads(threads)
+    for _ in range(warmup):
+        runner(x)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        for _ in range(runs):
+            runner(x)
+        wall = (time.perf_counter() - t0) * 1e3 / runs
+    ops = [(e.key, e.self_cpu_time_total / runs / 1e3) for e in prof.key_averages()]
+    ops = sorted((o for o in ops if o[1] > 0), key=lambda kv: -kv[1])
+    total = max(sum(ms for _, ms in ops), 1e-9)
+    return {"threads": int(threads), "runs": runs, "torch": torch.__version__, "wall_mean_ms": round(wall, 2),
+            "ops_ms": [{"op": k, "ms": round(ms, 3), "share": round(ms / total, 3)} for k, ms in ops[:12]]}
+
+
 def torch_runner(network: str, onnx_path, xfeat_weights=None, checkpoint=None) -> tuple[TorchRunner, str]:
     """A ``TorchRunner`` for ``network`` whose outputs carry the names of the model at ``onnx_path``."""
     from .xfeat import XFeatDense

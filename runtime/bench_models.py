@@ -373,8 +373,11 @@ def bench_models(queries, networks=NETWORKS, precisions=PRECISIONS, threads="1,0
                 slow = r is not None and r["ort_fp32_over_torch"] is not None and r["ort_fp32_over_torch"] < 2.0
                 if profile == "all" or profile is True or slow:
                     log(f"profiling onnxruntime {net} fp32 at {t} thread(s) ...")
-                    prof.append(dict(network=net, **profile_ort(ctx["ref_models"][net].path,
-                                                                ctx["inputs"][net][0], t)))
+                    entry = dict(network=net, **profile_ort(ctx["ref_models"][net].path, ctx["inputs"][net][0], t))
+                    if net in ctx["runners"]:
+                        from rgbd_reloc.export.bench import profile_torch
+                        entry["torch"] = profile_torch(ctx["runners"][net][0], ctx["inputs"][net][0], t)
+                    prof.append(entry)
     load_end = [round(v, 2) for v in os.getloadavg()]
     info = machine_info()
     info["openvino"] = _openvino_version()
@@ -456,6 +459,11 @@ def markdown(res: dict) -> str:
         lines.append("")
     for p in res.get("profile", []):
         top = ", ".join(f"{o['op']} {o['ms']:.2f} ms ({100 * o['share']:.0f} %)" for o in p["ops_ms"][:6])
-        lines.append(f"onnxruntime profile, {p['model']} at {p['threads']} thread(s): model_run median "
+        lines.append(f"- onnxruntime profile, {p['model']} at {p['threads']} thread(s): model_run median "
                      f"{p['model_run_median_ms']} ms, nodes {p['node_time_mean_ms']} ms; by operator: {top}.")
+        if "torch" in p:
+            tp = p["torch"]
+            top = ", ".join(f"{o['op']} {o['ms']:.2f} ms ({100 * o['share']:.0f} %)" for o in tp["ops_ms"][:6])
+            lines.append(f"  torch eager profile, same input and threads: {tp['wall_mean_ms']} ms per run under the "
+                         f"profiler; by operator (self CPU): {top}.")
     return "\n".join(lines).rstrip() + "\n"

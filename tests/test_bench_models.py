@@ -67,7 +67,7 @@ def test_models_command_measures_every_row(hard_query, xfeat_weights, tmp_path, 
     from rgbd_reloc.runtime.cli.bench import main
     out = tmp_path / "models.json"
     assert main(["models", str(hard_query), "--runs", "2", "--limit", "2", "--warmup", "1", "--gap-ms", "0",
-                 "--threads", "1,0", "--xfeat-weights", str(xfeat_weights), "--profile", "all",
+                 "--threads", "1,0", "--xfeat-weights", str(xfeat_weights), "--profile", "off",
                  "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     res = json.loads(out.read_text())
@@ -95,13 +95,27 @@ def test_models_command_measures_every_row(hard_query, xfeat_weights, tmp_path, 
         assert max(res["parity"][net]["torch_eager_vs_ort_fp32"].values()) < 1e-4
         if _has_openvino():
             assert max(res["parity"][net]["openvino_fp32_vs_ort_fp32"].values()) < 1e-4
-    # the onnxruntime profile: convolutions are where the fp32 networks spend most of their time
-    assert {p["network"] for p in res["profile"]} == set(NETWORKS)
-    for p in res["profile"]:
-        assert p["runs"] == 20 and p["ops_ms"][0]["op"] in ("Conv", "FusedConv")
-        assert 0 < p["node_time_mean_ms"] <= 1.5 * p["model_run_median_ms"]
+    assert res["profile"] == []
     assert "| xfeat | extractor | ORT | fp32 |" in printed and "ORT fp32 vs torch" in printed
     assert "Load average" in printed and "torch eager vs ort fp32" in printed
+
+
+def test_models_command_profiles_onnxruntime_and_torch(hard_query, tmp_path, capsys):
+    pytest.importorskip("torch")
+    from rgbd_reloc.runtime.cli.bench import main
+    out = tmp_path / "p.json"
+    assert main(["models", str(hard_query), "--runs", "2", "--limit", "1", "--warmup", "0", "--threads", "1",
+                 "--networks", "global-rgb,global-depth", "--precisions", "fp32", "--backends", "onnxruntime,torch",
+                 "--opencv", "", "--profile", "all", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert [p["network"] for p in res["profile"]] == ["global-rgb", "global-depth"]
+    for p in res["profile"]:
+        # convolutions are where both spend most of their time
+        assert p["runs"] == 20 and p["ops_ms"][0]["op"] in ("Conv", "FusedConv")
+        assert 0 < p["node_time_mean_ms"] <= 1.5 * p["model_run_median_ms"]
+        assert abs(sum(o["share"] for o in p["ops_ms"]) - 1.0) < 0.01
+        assert p["torch"]["runs"] == 20 and any("conv" in o["op"] for o in p["torch"]["ops_ms"][:3])
+    assert "onnxruntime profile, global-depth.onnx at 1 thread(s)" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("net", NETWORKS)

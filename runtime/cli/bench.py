@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -82,7 +83,7 @@ def cmd_models(a) -> int:
         print(f"{a.queries}: query frame folder not found", file=sys.stderr)
         return 2
     profile = {"auto": "auto", "all": "all", "off": False}[a.profile]
-    command = "reloc-bench models " + " ".join(a.argv) if a.argv is not None else None
+    command = "reloc-bench models " + shlex.join(a.argv) if a.argv is not None else None
     res = bench_models(a.queries, networks=a.networks.split(","), precisions=a.precisions.split(","),
                        threads=a.threads, backends=a.backends.split(","), runs=a.runs, limit=a.limit,
                        max_features=a.features, warmup=a.warmup, gap_ms=a.gap_ms, xfeat_weights=a.xfeat_weights,
