@@ -44,6 +44,20 @@ def map_disk_bytes(map_path) -> int:
     return sum(p.stat().st_size for p in Path(map_path).iterdir() if p.is_file())
 
 
+def drop_page_cache(map_path) -> bool:
+    """Ask the kernel to drop the map files' pages from the page cache (a cold open); False if it cannot."""
+    if not hasattr(os, "posix_fadvise"):
+        return False
+    for p in Path(map_path).iterdir():
+        if p.is_file():
+            fd = os.open(p, os.O_RDONLY)
+            try:
+                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            finally:
+                os.close(fd)
+    return True
+
+
 def _percentiles(xs) -> dict:
     a = np.asarray(xs, dtype=np.float64)
     return {"median": round(float(np.median(a)), 2), "p90": round(float(np.percentile(a, 90)), 2)}
@@ -102,12 +116,15 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
 
 
 def memory_breakdown(queries: str, map_path: str, precision: str | None = None, limit: int = 20,
-                     threads: int | None = None, alpha="auto", topk: int = 5, view_cache: int | None = None) -> dict:
+                     threads: int | None = None, alpha="auto", topk: int = 5, view_cache: int | None = None,
+                     cold: bool = False) -> dict:
     """Where this process's resident memory goes, stage by stage (run it in a fresh process).
 
     Builds what ``Localizer.from_map`` builds, one piece at a time, and reads the RSS after each:
     the imports, the three ONNX sessions, the map opened (memory-mapped), the Localizer built over
     it (search index, keyframe views), the first query (onnxruntime's buffers) and ``limit`` queries.
+    With ``cold`` the map's pages are dropped from the page cache first, so that the open and the
+    first query read it from the disk.
     """
     stages = [("python + numpy", rss_mib())]
     import cv2  # noqa: F401
@@ -123,6 +140,7 @@ def memory_breakdown(queries: str, map_path: str, precision: str | None = None, 
                                        threads=threads, **kw)
     g_rgb, g_dep = L.make_global_descriptors(h["global"]["type"], threads=threads, **kw)
     stages.append(("3 ONNX sessions", rss_mib()))
+    dropped = drop_page_cache(map_path) if cold else False
     t = time.perf_counter()
     rmap = load_map(map_path)
     map_load_ms = (time.perf_counter() - t) * 1e3
@@ -137,8 +155,12 @@ def memory_breakdown(queries: str, map_path: str, precision: str | None = None, 
     src = open_frames(queries)
     frames = [src[i] for i in np.linspace(0, len(src) - 1, min(limit, len(src))).round().astype(int)]
     ok = 0
+    query_ms = []
     for n, fr in enumerate(frames):
-        ok += bool(loc.localize(fr.color(), fr.depth(), src.intrinsics).ok)
+        color, depth = fr.color(), fr.depth()
+        t = time.perf_counter()
+        ok += bool(loc.localize(color, depth, src.intrinsics).ok)
+        query_ms.append((time.perf_counter() - t) * 1e3)
         if n == 0:
             stages.append(("first query", rss_mib()))
     stages.append((f"after {len(frames)} queries", rss_mib()))
@@ -147,7 +169,9 @@ def memory_breakdown(queries: str, map_path: str, precision: str | None = None, 
     return {"map": str(map_path), "map_keyframes": K, "precision": rmap.header.get("precision", "fp32"),
             "queries": len(frames), "localized": ok, "map_bytes": size,
             "map_mb_per_1000_keyframes": round(size / 1e6 * 1000.0 / max(K, 1), 1),
-            "map_load_ms": round(map_load_ms, 1), "localizer_init_ms": round(init_ms, 1),
+            "map_load_ms": round(map_load_ms, 1), "localizer_init_ms": round(init_ms, 1), "cold": dropped,
+            "first_query_ms": round(query_ms[0], 1) if query_ms else None,
+            "median_query_ms": round(float(np.median(query_ms)), 1) if query_ms else None,
             "views_cached": len(getattr(loc, "_views", getattr(loc, "views", []))),
             "stages": [{"stage": name, **r} for name, r in stages],
             "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
@@ -221,14 +245,17 @@ def _main(argv: list[str]) -> int:
         ap.add_argument("--alpha", default="auto", type=lambda s: s if s == "auto" else float(s))
         ap.add_argument("--topk", type=int, default=5)
         ap.add_argument("--view-cache", type=int, default=None)
+        ap.add_argument("--cold", action="store_true", help="drop the map's pages from the page cache first")
         ap.add_argument("--json", default=None)
         a = ap.parse_args(argv[1:])
         b = memory_breakdown(a.queries, a.map, precision=a.precision, limit=a.limit, threads=a.threads,
-                             alpha=a.alpha, topk=a.topk, view_cache=a.view_cache)
+                             alpha=a.alpha, topk=a.topk, view_cache=a.view_cache, cold=a.cold)
         print(breakdown_table(b))
         print(f"peak RSS {b['peak_rss_mib']} MiB; map {b['map_keyframes']} keyframes, {b['map_bytes'] / 1e6:.1f} MB "
-              f"({b['map_mb_per_1000_keyframes']} MB per 1000), opened in {b['map_load_ms']} ms, Localizer "
-              f"built in {b['localizer_init_ms']} ms; {b['localized']}/{b['queries']} localized")
+              f"({b['map_mb_per_1000_keyframes']} MB per 1000), opened in {b['map_load_ms']} ms"
+              f"{' (cold page cache)' if b['cold'] else ''}, Localizer built in {b['localizer_init_ms']} ms; "
+              f"first query {b['first_query_ms']} ms, median {b['median_query_ms']} ms; "
+              f"{b['localized']}/{b['queries']} localized")
         if a.json:
             Path(a.json).write_text(json.dumps(b, indent=1) + "\n")
         return 0
