@@ -49,6 +49,8 @@ class IcpConfig:
     refine_levels: int = 2               # refine_pose runs the last this many levels
     max_refine_shift: float = 0.15       # metres: a refinement that moves the pose further is refused
     max_refine_turn: float = 6.0         # degrees
+    refine_points: int = 1200            # source points per level in refine_pose / refine_joint
+    tolerance: float = 5e-4              # an ICP level stops once an update moves < this (rad and m)
 
 
 @dataclass
@@ -271,7 +273,7 @@ def _apply(T: np.ndarray, delta: np.ndarray, center: np.ndarray) -> np.ndarray:
 
 
 def align(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, iterations: int,
-          huber: float = 0.02, noise_weights: bool = False) -> np.ndarray:
+          huber: float = 0.02, noise_weights: bool = False, tolerance: float = 1e-4) -> np.ndarray:
     """Point-to-plane ICP of camera-frame points against the targets from T_init; returns T_wc."""
     st = _stack(targets)
     T = np.asarray(T_init, np.float64).copy()
@@ -284,7 +286,7 @@ def align(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, it
         if delta is None or len(r) < 6:
             break
         T = _apply(T, delta, center)
-        if np.linalg.norm(delta[:3]) < 1e-4 and np.linalg.norm(delta[3:]) < 1e-4:
+        if np.linalg.norm(delta[:3]) < tolerance and np.linalg.norm(delta[3:]) < tolerance:
             break
     return T
 
@@ -426,14 +428,16 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     # coarse level for every hypothesis, keep the best few
     scored = []
     for h in hyps:
-        T = align(levels[0], targets, h, conf.thresholds[0], conf.iterations[0], conf.huber, conf.noise_weights)
+        T = align(levels[0], targets, h, conf.thresholds[0], conf.iterations[0], conf.huber, conf.noise_weights,
+                  conf.tolerance)
         ev = evaluate(levels[0], targets, T, conf.thresholds[-1] * 2)
         scored.append((ev["fitness"] - ev["violation"], T))
     scored.sort(key=lambda x: -x[0])
     finals = []
     for _, T in scored[: max(conf.keep_after_coarse, 1)]:
         for lvl in range(1, len(levels)):
-            T = align(levels[lvl], targets, T, conf.thresholds[lvl], conf.iterations[lvl], conf.huber, conf.noise_weights)
+            T = align(levels[lvl], targets, T, conf.thresholds[lvl], conf.iterations[lvl], conf.huber,
+                      conf.noise_weights, conf.tolerance)
         ev = evaluate(levels[-1], targets, T, conf.inlier_distance)
         finals.append((ev["fitness"] - ev["violation"], T, ev))
     finals.sort(key=lambda x: -x[0])
@@ -457,7 +461,8 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     return res
 
 
-def _refine(query_depth, intrinsics, candidates, T_init, conf: IcpConfig, levels, step) -> np.ndarray | None:
+def _refine(query_depth, intrinsics, candidates, T_init, conf: IcpConfig, levels, step,
+            max_points: int | None = None) -> np.ndarray | None:
     """ICP over the given pyramid levels, ``step(src, targets, T, level) -> T`` per level; None
     without usable depth."""
     targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
@@ -467,7 +472,8 @@ def _refine(query_depth, intrinsics, candidates, T_init, conf: IcpConfig, levels
     rng = np.random.default_rng(conf.seed)
     T = np.asarray(T_init, np.float64)
     for i in levels:
-        src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range), conf.max_points, rng)
+        src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range),
+                         max_points or conf.max_points, rng)
         if len(src) < 50:
             return None
         T = step(src, targets, T, i)
@@ -488,7 +494,8 @@ def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_i
     levels = range(len(conf.strides)) if all_levels else _last_levels(conf)
     return _refine(query_depth, intrinsics, candidates, T_init, conf, levels,
                    lambda src, tg, T, i: align(src, tg, T, conf.thresholds[i], conf.iterations[i], conf.huber,
-                                               conf.noise_weights))
+                                               conf.noise_weights, conf.tolerance),
+                   max_points=conf.refine_points)
 
 
 def refine_joint(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
@@ -497,7 +504,8 @@ def refine_joint(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_
     conf = conf or IcpConfig()
     return _refine(query_depth, intrinsics, candidates, T_init, conf, _last_levels(conf),
                    lambda src, tg, T, i: align_joint(src, tg, T, conf.thresholds[i], conf.iterations[i],
-                                                     feat_cam, feat_world, conf.huber))
+                                                     feat_cam, feat_world, conf.huber),
+                   max_points=conf.refine_points)
 
 
 def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T: np.ndarray,

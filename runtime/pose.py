@@ -76,6 +76,10 @@ class PoseConfig:
     refit_rounds: int = 2                # least-squares refits on the inliers after RANSAC
     seed: int = 0
     min_depth_points: int = 12           # fewer lifted query keypoints -> PnP
+    # early exit: when the first candidate alone gives a 3D-3D pose with this many unique inlier
+    # keypoints and this inlier ratio, the others are not matched (0: always pool every candidate)
+    early_inliers: int = 150
+    early_ratio: float = 0.5
     # 2D-3D fallback
     pnp_reprojection_px: float = 6.0
     pnp_iterations: int = 1000
@@ -120,11 +124,14 @@ class PoseEstimate:
 # --------------------------------------------------------------------------- correspondences
 
 
-def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig):
-    """Matches against each candidate, pooled: (query index, world point, candidate index) arrays."""
+def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig, which=None):
+    """Matches against each candidate (or those numbered in ``which``), pooled: (query index, world
+    point, candidate index) arrays."""
     qi, Xw, ci = [], [], []
     ratio = conf.ratio_binary if query_feats.binary else conf.ratio
     for c, kf in enumerate(candidates):
+        if which is not None and c not in which:
+            continue
         if len(kf.features) == 0:
             continue
         m = match_mutual(query_feats, kf.features, ratio=ratio)
@@ -279,9 +286,52 @@ def _icp_possible(query_depth, cands) -> bool:
             and any(c.depth is not None and c.depth_intrinsics is not None for c in cands))
 
 
+def _solve(query_feats, query_depth, intr, qi, Xw, conf: PoseConfig):
+    """(T, inlier mask over the correspondences, rmse, method, query pixels) from pooled matches."""
+    n = len(qi)
+    uv = query_feats.keypoints[qi].astype(np.float64)
+    use_3d = False
+    if query_depth is not None:
+        Pq, vq = lift_keypoints(uv, query_depth, intr)
+        use_3d = int(vq.sum()) >= conf.min_depth_points
+    if use_3d:
+        T, inl_sub, rmse = _solve_kabsch(Pq[vq], Xw[vq], conf)
+        inl = np.zeros(n, bool)
+        if T is not None:
+            inl[np.flatnonzero(vq)[inl_sub]] = True
+        return T, inl, rmse, "kabsch", uv
+    T, inl, rmse = _solve_pnp(Xw, uv, intr, conf)
+    return T, inl, rmse, "pnp", uv
+
+
+def _early_exit(query_feats, query_depth, intr, cands, conf: PoseConfig):
+    """The first candidate's correspondences and pose when they alone are strong enough, else None."""
+    if conf.early_inliers <= 0 or len(cands) < 2 or query_depth is None:
+        return None
+    qi, Xw, ci = pool_correspondences(query_feats, cands, conf, which={0})
+    if len(qi) < max(conf.min_correspondences, conf.early_inliers):
+        return qi, Xw, ci, None
+    T, inl, rmse, method, uv = _solve(query_feats, query_depth, intr, qi, Xw, conf)
+    if T is None or method != "kabsch":
+        return qi, Xw, ci, None
+    uniq = len(np.unique(qi[inl]))
+    if uniq >= conf.early_inliers and uniq / max(len(np.unique(qi)), 1) >= conf.early_ratio:
+        return qi, Xw, ci, (T, inl, rmse, method, uv)
+    return qi, Xw, ci, None
+
+
 def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings) -> PoseEstimate:
     t0 = time.perf_counter()
-    qi, Xw, ci = pool_correspondences(query_feats, cands, conf)
+    first = _early_exit(query_feats, query_depth, intr, cands, conf)
+    solved = None
+    if first is not None and first[3] is not None:
+        qi, Xw, ci, solved = first
+    elif first is not None:
+        # the first candidate's matches are kept; the others are matched and pooled with them
+        rest = pool_correspondences(query_feats, cands, conf, which=set(range(1, len(cands))))
+        qi, Xw, ci = (np.concatenate([a, b]) for a, b in zip(first[:3], rest))
+    else:
+        qi, Xw, ci = pool_correspondences(query_feats, cands, conf)
     t1 = time.perf_counter()
     timings["match"] = (t1 - t0) * 1e3
     n = len(qi)
@@ -289,20 +339,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if n < conf.min_correspondences:
         return PoseEstimate(False, None, reason=f"too few matches ({n} < {conf.min_correspondences})",
                             method="kabsch" if query_depth is not None else "pnp", **base)
-    uv = query_feats.keypoints[qi].astype(np.float64)
-    use_3d = False
-    if query_depth is not None:
-        Pq, vq = lift_keypoints(uv, query_depth, intr)
-        use_3d = int(vq.sum()) >= conf.min_depth_points
-    if use_3d:
-        method = "kabsch"
-        T, inl_sub, rmse = _solve_kabsch(Pq[vq], Xw[vq], conf)
-        inl = np.zeros(n, bool)
-        if T is not None:
-            inl[np.flatnonzero(vq)[inl_sub]] = True
-    else:
-        method = "pnp"
-        T, inl, rmse = _solve_pnp(Xw, uv, intr, conf)
+    T, inl, rmse, method, uv = solved if solved is not None else _solve(query_feats, query_depth, intr, qi, Xw, conf)
     t2 = time.perf_counter()
     timings[method] = (t2 - t1) * 1e3
     if T is None:
@@ -328,6 +365,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
         timings["refine"] = (time.perf_counter() - t2) * 1e3
     est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf, base)
     est.details.update(refined)
+    est.details["early_exit"] = int(solved is not None)
     return est
 
 

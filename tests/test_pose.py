@@ -59,8 +59,9 @@ def test_kabsch_pose_within_tolerance(setup):
 
 def test_pooling_beats_or_equals_the_single_nearest_keyframe(setup):
     q = setup["query"]
-    one = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"][:1], PoseConfig())
-    pooled = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    conf = PoseConfig(early_inliers=0)        # pool every candidate
+    one = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"][:1], conf)
+    pooled = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], conf)
     assert pooled.inliers > one.inliers
     assert len(pooled.support) >= 2
 
@@ -143,3 +144,29 @@ def test_keyframe_view_refuses_inconsistent_arrays(setup):
         KeyframeView(kf.name, kf.T_wc, kf.features, kf.points_w[:-1], kf.valid, kf.depth, kf.depth_intrinsics)
     with pytest.raises(ValueError, match="its intrinsics say 160x120"):
         KeyframeView(kf.name, kf.T_wc, kf.features, kf.points_w, kf.valid, kf.depth[:-1], kf.depth_intrinsics)
+
+
+def test_early_exit_matches_one_keyframe_when_it_is_enough(setup):
+    """A strong first candidate ends matching there: fewer correspondences, the same pose within mm."""
+    q = setup["query"]
+    full = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig(early_inliers=0))
+    early = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"],
+                          PoseConfig(early_inliers=30, early_ratio=0.2))
+    assert full.ok and early.ok, (full.reason, early.reason)
+    assert full.details["early_exit"] == 0 and early.details["early_exit"] == 1
+    assert set(early.support) == {setup["near"][0].name}
+    assert early.num_correspondences < full.num_correspondences
+    te, re = _err(early.T_wc, q.pose)
+    assert te < 0.05 and re < 3.0
+    assert translation_error(early.T_wc, full.T_wc) < 0.02
+
+
+def test_early_exit_falls_back_to_pooling_when_the_first_keyframe_is_weak(setup):
+    """An unreachable bar: every candidate is matched, and the result equals plain pooling."""
+    q = setup["query"]
+    full = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig(early_inliers=0))
+    tried = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"],
+                          PoseConfig(early_inliers=100000))
+    assert tried.details["early_exit"] == 0
+    assert tried.num_correspondences == full.num_correspondences
+    assert np.allclose(tried.T_attempt, full.T_attempt)
