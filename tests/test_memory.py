@@ -27,9 +27,9 @@ QUERY_IDX = (2, 33, 61, 88, 117, 146)
 # Peak-RSS map: 100 keyframes spread over the whole kitchen, XFeat 2000 + NetVLAD (as shipped).
 RSS_MAP_IDX = range(0, 1000, 10)
 RSS_QUERY_IDX = (5, 155, 305, 455, 605, 755, 905)
-# Measured (docs/bench_memory.md), 2-core machine, 2 threads: lazy views 241-242 MiB peak with
-# this map and these queries; every view built up front (the former Localizer) 305-306 MiB.
-# The bound leaves 28 MiB (12 %) above the lazy figure and sits 35 MiB under the eager one.
+# Measured (docs/bench_memory.md), 2-core machine, 2 threads: lazy views 236-242 MiB peak with
+# this map and these queries; every view built up front (the former Localizer) 302-306 MiB.
+# The bound leaves 28-34 MiB (12-15 %) above the lazy figure and sits 32-36 MiB under the eager one.
 RSS_BOUND_MIB = 270
 
 
