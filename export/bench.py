@@ -263,19 +263,25 @@ def pair_pose(ex, src, i0: int, gap: int = 10) -> dict:
             "r_err_deg": round(g.rotation_error_deg(r.T, gt), 2)}
 
 
-def pair_report(model_path, src, starts=(0, 300, 600, 900), gap: int = 10, threads: int = 2) -> dict:
+def pair_report(model_path, src, starts=(0, 300, 600, 900), gap: int = 10, threads: int = 2,
+                backend: str = "onnxruntime", precision_hint: str = "f32") -> dict:
     """Mutual-NN matches, RANSAC-Kabsch inliers and relative-pose error on frame pairs
-    (i, i + gap) of ``src``, plus the median dense latency on its first frame."""
+    (i, i + gap) of ``src``, plus the median dense latency on its first frame; ``backend`` /
+    ``precision_hint`` run the network through ``OnnxModel``'s other backend (OpenVINO)."""
     from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor
+    from rgbd_reloc.runtime.onnx_model import OnnxModel
     from rgbd_reloc.runtime.preprocess import prepare_color
 
     ex = OnnxLocalExtractor(model_path, threads=threads)
+    if backend != "onnxruntime":
+        ex.model = OnnxModel(model_path, threads=threads, backend=backend, precision_hint=precision_hint)
     pairs = []
     for i0 in starts:
         pairs.append(pair_pose(ex, src, i0, gap))
     x, _ = prepare_color(src[0].color(), ex.model.meta)
     t = _time(lambda: ex.model.run(x), 10)
-    return {"model": str(model_path), "pairs": pairs, "dense_median_ms": round(float(np.median(t)), 1)}
+    return {"model": str(model_path), "backend": backend, "precision_hint": precision_hint if backend != "onnxruntime"
+            else None, "pairs": pairs, "dense_median_ms": round(float(np.median(t)), 1)}
 
 
 def main(argv=None) -> int:
@@ -291,11 +297,15 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--variants", nargs="+", default=None,
                    help="instead: inliers on kitchen pairs (i, i+10) and latency of each of these local models")
+    p.add_argument("--backend", default="onnxruntime", choices=["onnxruntime", "openvino"],
+                   help="with --variants: the runtime backend of OnnxModel")
+    p.add_argument("--precision-hint", default="f32", help="with --backend openvino: f32 (default) or bf16")
     a = p.parse_args(argv)
     if a.variants:
         src = open_frames(a.frames)
         for m in a.variants:
-            print(json.dumps(pair_report(m, src, threads=a.threads)))
+            print(json.dumps(pair_report(m, src, threads=a.threads, backend=a.backend,
+                                         precision_hint=a.precision_hint)))
         return 0
     img = open_frames(a.frames)[0].color()
     print(json.dumps(bench_xfeat(a.model, a.weights, img, a.threads, a.runs), indent=1))
