@@ -20,7 +20,8 @@ runtime's spinning worker threads do not eat into the next one's time. Thread se
 process-wide (OpenCV's, torch's) are switched between the groups of a round, outside the timed
 calls. The result holds median and p90 per variant, ratios between variants, output parity
 (max abs difference against onnxruntime fp32 on one real frame), the load average at the start
-and the end, and optionally an onnxruntime profile per network (time per operator type).
+and the end, and optionally profiles per network (time per operator type): onnxruntime's
+profiler, torch.profiler on the eager twin, OpenVINO's per-node counters, one after the other.
 """
 from __future__ import annotations
 
@@ -301,6 +302,32 @@ def profile_ort(path, x: np.ndarray, threads: int, runs: int = 20, warmup: int =
                              for k, us in sorted(nodes.items(), key=lambda kv: -kv[1])[:8]]}
 
 
+def profile_openvino(path, x: np.ndarray, threads: int, runs: int = 20, warmup: int = 3) -> dict:
+    """OpenVINO's per-node counters (``PERF_COUNT``) on one model at f32 inference precision:
+    mean ms per run by node type, after ``warmup`` runs that are left out."""
+    import openvino as ov
+    core = ov.Core()
+    model = core.read_model(str(path))
+    model.reshape({model.inputs[0].get_any_name(): ov.PartialShape(list(x.shape))})
+    compiled = core.compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": int(threads),
+                                                 "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1, "PERF_COUNT": True})
+    req = compiled.create_infer_request()
+    for _ in range(warmup):
+        req.infer({0: x})
+    by_type: dict[str, float] = {}
+    wall = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        req.infer({0: x})
+        wall.append((time.perf_counter() - t0) * 1e3)
+        for info in req.profiling_info:
+            by_type[info.node_type] = by_type.get(info.node_type, 0.0) + info.real_time.total_seconds() * 1e3
+    total = max(sum(by_type.values()), 1e-9)
+    return {"runs": runs, "wall_median_ms": round(float(np.median(wall)), 2), "node_time_mean_ms": round(total / runs, 2),
+            "ops_ms": [{"op": k, "ms": round(v / runs, 3), "share": round(v / total, 3)}
+                       for k, v in sorted(by_type.items(), key=lambda kv: -kv[1])[:12]]}
+
+
 def _stats(ts) -> dict:
     a = np.asarray(ts, np.float64)
     return {"median_ms": round(float(np.median(a)), 2), "p90_ms": round(float(np.percentile(a, 90)), 2),
@@ -377,6 +404,8 @@ def bench_models(queries, networks=NETWORKS, precisions=PRECISIONS, threads="1,0
                     if net in ctx["runners"]:
                         from rgbd_reloc.export.bench import profile_torch
                         entry["torch"] = profile_torch(ctx["runners"][net][0], ctx["inputs"][net][0], t)
+                    if "openvino" in backends and _openvino_version() is not None:
+                        entry["openvino"] = profile_openvino(ctx["ref_models"][net].path, ctx["inputs"][net][0], t)
                     prof.append(entry)
     load_end = [round(v, 2) for v in os.getloadavg()]
     info = machine_info()
@@ -466,4 +495,9 @@ def markdown(res: dict) -> str:
             top = ", ".join(f"{o['op']} {o['ms']:.2f} ms ({100 * o['share']:.0f} %)" for o in tp["ops_ms"][:6])
             lines.append(f"  torch eager profile, same input and threads: {tp['wall_mean_ms']} ms per run under the "
                          f"profiler; by operator (self CPU): {top}.")
+        if "openvino" in p:
+            op = p["openvino"]
+            top = ", ".join(f"{o['op']} {o['ms']:.2f} ms ({100 * o['share']:.0f} %)" for o in op["ops_ms"][:6])
+            lines.append(f"  OpenVINO f32 profile (PERF_COUNT), same input and threads: {op['wall_median_ms']} ms per run; "
+                         f"by node type: {top}.")
     return "\n".join(lines).rstrip() + "\n"

@@ -105,7 +105,7 @@ def test_models_command_profiles_onnxruntime_and_torch(hard_query, tmp_path, cap
     from rgbd_reloc.runtime.cli.bench import main
     out = tmp_path / "p.json"
     assert main(["models", str(hard_query), "--runs", "2", "--limit", "1", "--warmup", "0", "--threads", "1",
-                 "--networks", "global-rgb,global-depth", "--precisions", "fp32", "--backends", "onnxruntime,torch",
+                 "--networks", "global-rgb,global-depth", "--precisions", "fp32", "--backends", "onnxruntime,openvino,torch",
                  "--opencv", "", "--profile", "all", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     assert [p["network"] for p in res["profile"]] == ["global-rgb", "global-depth"]
@@ -115,6 +115,8 @@ def test_models_command_profiles_onnxruntime_and_torch(hard_query, tmp_path, cap
         assert 0 < p["node_time_mean_ms"] <= 1.5 * p["model_run_median_ms"]
         assert abs(sum(o["share"] for o in p["ops_ms"]) - 1.0) < 0.01
         assert p["torch"]["runs"] == 20 and any("conv" in o["op"] for o in p["torch"]["ops_ms"][:3])
+        if _has_openvino():
+            assert p["openvino"]["runs"] == 20 and p["openvino"]["ops_ms"][0]["op"] == "Convolution"
     assert "onnxruntime profile, global-depth.onnx at 1 thread(s)" in capsys.readouterr().out
 
 
