@@ -6,7 +6,8 @@ runtime configures itself from that metadata only.
 
 Two CPU backends run the same ONNX file behind the same ``run()`` contract: onnxruntime (the
 default, a dependency) and OpenVINO (optional, ``pip install 'rgbd-reloc[openvino]'``), which
-``reloc-bench models`` measured faster on these networks (docs/bench_models.md).
+``reloc-bench models`` measured about 1.3x faster on the two XFeat networks at f32 and not faster on
+the depth branch (docs/bench_models.md).
 """
 from __future__ import annotations
 
