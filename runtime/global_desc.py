@@ -11,12 +11,13 @@ from .preprocess import prepare
 class GlobalDescriptor:
     """``GlobalDescriptor(path)(image) -> (D,)``; ``path=None`` with ``kind`` picks the shipped model."""
 
-    def __init__(self, path=None, threads: int | None = None, kind: str | None = None):
+    def __init__(self, path=None, threads: int | None = None, kind: str | None = None,
+                 engine: str = "onnxruntime"):
         if path is None:
             if kind is None:
                 raise ModelError("GlobalDescriptor needs a model path or kind='global-rgb'|'global-depth'")
             path = default_model_path(kind)
-        self.model = OnnxModel(path, threads=threads)
+        self.model = OnnxModel(path, threads=threads, backend=engine)
         if self.model.kind not in ("global-rgb", "global-depth"):
             raise ModelError(f"{self.model.path}: a {self.model.kind} model, not a global descriptor")
         if kind is not None and kind != self.model.kind:

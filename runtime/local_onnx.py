@@ -69,11 +69,11 @@ class OnnxLocalExtractor:
     """A ``LocalExtractor`` running a local-feature ONNX model (kind ``local``)."""
 
     def __init__(self, path=None, top_k: int | None = None, threads: int | None = None,
-                 threshold: float | None = None, nms_radius: int | None = None):
+                 threshold: float | None = None, nms_radius: int | None = None, engine: str = "onnxruntime"):
         if path is None:
             from .onnx_model import default_model_path
             path = default_model_path("local")
-        self.model = OnnxModel(path, threads=threads)
+        self.model = OnnxModel(path, threads=threads, backend=engine)
         if self.model.kind != "local":
             raise ModelError(f"{self.model.path}: a {self.model.kind} model, not a local-feature model")
         meta = self.model.meta

@@ -67,11 +67,12 @@ def default_features() -> str:
 
 
 def make_local_extractor(name: str, max_features: int = 2000, threads: int | None = None,
-                         precision: str = "fp32"):
+                         precision: str = "fp32", engine: str = "onnxruntime"):
     """A ``LocalExtractor`` by backend name; each carries ``.name`` and ``.sha256`` (None for OpenCV).
 
     ``precision`` picks the shipped ONNX variant of a learned backend (models/<stem>.<precision>.onnx);
-    the OpenCV backends have no model and ignore it.
+    ``engine`` runs it: ``onnxruntime`` (default) or ``openvino`` (the optional ``openvino`` extra).
+    The OpenCV backends have no model and ignore both.
     """
     name = name.lower()
     _check_precision(precision)
@@ -90,7 +91,7 @@ def make_local_extractor(name: str, max_features: int = 2000, threads: int | Non
             raise FileNotFoundError(f"local backend {name!r}: no {precision} ONNX model installed in models/ "
                                     f"(reloc-export writes it); OpenCV backends need none: {', '.join(OPENCV_BACKENDS)}")
         from .local_onnx import OnnxLocalExtractor
-        ex = OnnxLocalExtractor(path, top_k=max_features, threads=threads)
+        ex = OnnxLocalExtractor(path, top_k=max_features, threads=threads, engine=engine)
         if getattr(ex, "sha256", None) is None:
             from .onnx_model import sha256_file
             sha = getattr(getattr(ex, "model", None), "sha256", None) or sha256_file(path)
@@ -102,9 +103,10 @@ def make_local_extractor(name: str, max_features: int = 2000, threads: int | Non
     raise ValueError(f"unknown feature backend {name!r}; one of {', '.join(BACKENDS)}")
 
 
-def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None, precision: str = "fp32"):
+def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None, precision: str = "fp32",
+                            engine: str = "onnxruntime"):
     """The (rgb, depth) global descriptor pair: ``thumbnail`` (classical) or ``netvlad`` (ONNX models/,
-    the ``precision`` variant: fp32, fp16 or int8; ``thumbnail`` ignores it)."""
+    the ``precision`` variant: fp32, fp16 or int8, run by ``engine``; ``thumbnail`` ignores both)."""
     _check_precision(precision)
     if kind == "thumbnail":
         from .thumbnail import ThumbnailDepth, ThumbnailRGB
@@ -113,7 +115,7 @@ def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None,
         from .global_desc import GlobalDescriptor
         from .onnx_model import default_model_path
         # default_model_path names the missing file and how to regenerate it.
-        return tuple(GlobalDescriptor(default_model_path(k, precision), threads=threads)
+        return tuple(GlobalDescriptor(default_model_path(k, precision), threads=threads, engine=engine)
                      for k in ("global-rgb", "global-depth"))
     raise ValueError(f"unknown global descriptor {kind!r}; one of {', '.join(GLOBAL_KINDS)}")
 
@@ -225,12 +227,15 @@ class Localizer:
     def from_map(cls, map_path, features: str | None = None, alpha=0.5, topk: int = 5, threads: int | None = None,
                  pose_config: PoseConfig | None = None, max_features: int | None = None,
                  search: str = "auto", diversity: tuple[float, float] | None = DIVERSITY,
-                 precision: str | None = None, view_cache: int = VIEW_CACHE) -> "Localizer":
+                 precision: str | None = None, view_cache: int = VIEW_CACHE,
+                 engine: str = "onnxruntime") -> "Localizer":
         """Load a map and the models it was built with; refuse it if the installed models differ.
 
         ``features`` must name the backend the map was built with (None: take the map's).
         ``precision`` (fp32, fp16, int8) picks the shipped ONNX variants; None takes the map's
         (its header's ``precision``); another than the map was built with is refused.
+        ``engine`` runs the ONNX models: ``onnxruntime`` (default) or ``openvino`` (optional extra;
+        the same files, f32 inference, so the same map serves both).
         ``diversity`` = (metres, degrees): retrieved keyframes closer than this to a better-ranked
         one are passed over (``retrieval.topk_diverse``); None keeps the plain top-k.
         """
@@ -242,8 +247,9 @@ class Localizer:
             raise MapMismatchError(f"{map_path}: map built with {backend!r} features, asked for {features!r}; "
                                    f"rebuild it with reloc-map build --features {features}")
         extractor = make_local_extractor(backend, max_features=max_features or h["features"]["max_features"],
-                                         threads=threads, precision=precision)
-        g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=threads, precision=precision)
+                                         threads=threads, precision=precision, engine=engine)
+        g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=threads, precision=precision,
+                                               engine=engine)
         check_compatible(h, map_path, {"name": extractor.name, "sha256": getattr(extractor, "sha256", None)},
                          {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256},
                          precision=precision)

@@ -105,3 +105,19 @@ def test_same_answer_from_another_thread(kitchen, localizer):
     th.join()
     assert a.ok and out["r"].ok
     np.testing.assert_allclose(out["r"].pose, a.pose, atol=1e-9)   # seeded: the same frame, the same pose
+
+
+def test_openvino_engine_gives_the_onnxruntime_poses(kitchen, localizer):
+    """The same map and ONNX files under OpenVINO (f32): the same keyframes, inliers within a few, poses within 1 mm."""
+    # openvino comes with the dev extra (pyproject.toml), which the test command installs
+    src, path = kitchen
+    ov = Localizer.from_map(path, alpha="auto", topk=3, engine="openvino")
+    assert ov.extractor.model.backend == "openvino"
+    for i in QUERY_IDX[:4]:
+        q = src[i]
+        a = localizer.localize(q.color(), q.depth(), q.intrinsics)
+        b = ov.localize(q.color(), q.depth(), q.intrinsics)
+        assert a.ok and b.ok, (a.reason, b.reason)
+        assert a.retrieved == b.retrieved
+        assert abs(a.inliers - b.inliers) <= max(3, 0.02 * a.inliers)
+        assert translation_error(a.pose, b.pose) < 1e-3 and rotation_error_deg(a.pose, b.pose) < 0.05

@@ -126,10 +126,12 @@ def _read_results(path: Path) -> list[dict]:
 def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="0.5", topk: int = 5,
                 threads: int | None = None, viz_dir=None, limit: int | None = None,
                 global_desc: str | None = None, cache_dir=None, refine: str | None = None,
-                tum_camera: str | None = None, diversity=DIVERSITY, log=print, precision: str | None = None) -> dict:
+                tum_camera: str | None = None, diversity=DIVERSITY, log=print, precision: str | None = None,
+                engine: str = "onnxruntime") -> dict:
     """Localize every query frame, writing results as they come; returns the summary (with metrics if GT).
 
-    ``precision`` (fp32, fp16, int8; None: the map's) picks the ONNX model variants."""
+    ``precision`` (fp32, fp16, int8; None: the map's) picks the ONNX model variants; ``engine``
+    (onnxruntime, openvino) runs them."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     src = open_frames(queries, tum_camera=tum_camera)
@@ -139,16 +141,17 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
     t_load = time.perf_counter()
     conf = PoseConfig() if refine is None else PoseConfig(refine=refine)
     loc = Localizer.from_map(mpath, features=features, alpha=a, topk=topk, threads=threads, pose_config=conf,
-                             diversity=diversity, precision=precision)
+                             diversity=diversity, precision=precision, engine=engine)
     load_ms = (time.perf_counter() - t_load) * 1e3
     settings = {"format": RUN_FORMAT, "queries": str(Path(queries).resolve()), "map": str(Path(mpath).resolve()),
                 "features": loc.map.header["features"]["backend"], "global": loc.map.header["global"]["type"],
-                "precision": loc.precision, "alpha": a, "topk": int(topk), "refine": conf.refine,
+                "precision": loc.precision, "engine": engine, "alpha": a, "topk": int(topk), "refine": conf.refine,
                 "diversity": None if diversity is None else [float(x) for x in diversity]}
     run_json = out / "run.json"
     if run_json.is_file():
         old = json.loads(run_json.read_text())
         old.setdefault("precision", "fp32")  # run folders from before the precision was recorded
+        old.setdefault("engine", "onnxruntime")  # ... and the engine
         if old != settings:
             diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
             raise ValueError(f"{out}: holds the results of another run ({diff}); choose another --out")
@@ -257,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--precision", choices=PRECISIONS, default=None,
                     help="ONNX model variants (models/<stem>.<precision>.onnx); must be the map's "
                          "(default: the map's; fp32 when a map is built from frames)")
+    ap.add_argument("--engine", choices=["onnxruntime", "openvino"], default="onnxruntime",
+                    help="what runs the ONNX models: onnxruntime (default) or OpenVINO's CPU runtime (needs the "
+                         "openvino extra; the same files in f32, faster on Intel CPUs, docs/bench_models.md)")
     ap.add_argument("--refine", choices=["none", "pnp", "icp", "pnp+icp"], default=None,
                     help="pose refinement after RANSAC (default: the pose stage's, PoseConfig.refine)")
     ap.add_argument("--diversity", default=",".join(f"{x:g}" for x in DIVERSITY), metavar="METRES,DEGREES|none",
@@ -336,7 +342,7 @@ def main(argv=None) -> int:
                         viz_dir=a.viz, limit=a.limit, global_desc=a.global_desc, cache_dir=a.cache_dir,
                         refine=None if a.refine is None else ("" if a.refine == "none" else a.refine),
                         tum_camera=a.tum_camera, diversity=_parse_diversity(a.diversity), log=log,
-                        precision=a.precision)
+                        precision=a.precision, engine=a.engine)
     except (FrameFormatError, MapFormatError, MapMismatchError, ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"reloc-run: error: {e}", file=sys.stderr)
         return 2
