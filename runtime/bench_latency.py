@@ -64,7 +64,7 @@ def _percentiles(xs) -> dict:
 
 
 def run_one(queries: str, map_path: str, features: str | None, threads: int | None, alpha, topk: int,
-            limit: int, warmup: int = 3, precision: str | None = None) -> dict:
+            limit: int, warmup: int = 3, precision: str | None = None, engine: str = "onnxruntime") -> dict:
     """Measure one configuration in this process (called in the child)."""
     import cv2
 
@@ -79,7 +79,8 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     map_load_ms = (time.perf_counter() - t) * 1e3
     t = time.perf_counter()
     kw = {} if precision is None else {"precision": precision}
-    loc = Localizer.from_map(map_path, features=features, alpha=alpha, topk=topk, threads=threads, **kw)
+    loc = Localizer.from_map(map_path, features=features, alpha=alpha, topk=topk, threads=threads, engine=engine,
+                             **kw)
     load_ms = (time.perf_counter() - t) * 1e3
     rss_loaded = rss_mib()
     src = open_frames(queries)
@@ -104,7 +105,7 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     size = map_disk_bytes(map_path)
     rss_end = rss_mib()
     return {"features": loc.extractor.name, "threads": threads, "alpha": alpha, "topk": topk,
-            "precision": loc.map.header.get("precision", "fp32"),
+            "precision": loc.map.header.get("precision", "fp32"), "engine": engine,
             "queries": len(frames), "localized": ok, "map_keyframes": K,
             "map_load_ms": round(map_load_ms, 1), "localizer_load_ms": round(load_ms, 1),
             "map_load_ms_per_1000_keyframes": round(map_load_ms * 1000.0 / max(K, 1), 1),
@@ -194,7 +195,7 @@ def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, l
     for c in configs:
         spec = {"queries": str(queries), "map_path": str(map_for[c["features"]]), "features": c["features"],
                 "threads": c.get("threads"), "alpha": c.get("alpha", 0.5), "topk": c.get("topk", 5),
-                "limit": limit, "precision": c.get("precision")}
+                "limit": limit, "precision": c.get("precision"), "engine": c.get("engine", "onnxruntime")}
         env = dict(os.environ)
         if c.get("threads"):
             for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -217,13 +218,13 @@ def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, l
 def stage_table(rows: list[dict]) -> str:
     """Markdown: one row per configuration, median (p90) ms per stage, and the ratio to the first."""
     stages = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in rows)]
-    head = (["features", "precision", "threads"] + stages
+    head = (["features", "engine", "precision", "threads"] + stages
             + ["q/s", "x first", "peak RSS MiB", "keyframes", "map MB /1k kf", "map load ms /1k kf", "localized"])
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = rows[0]["stages_ms"]["total"]["median"] if rows else 1.0
     for r in rows:
         st = r["stages_ms"]
-        cells = [r["features"], r.get("precision", "fp32"), str(r["threads"] or "all")]
+        cells = [r["features"], r.get("engine", "onnxruntime"), r.get("precision", "fp32"), str(r["threads"] or "all")]
         cells += [f"{st[s]['median']} ({st[s]['p90']})" if s in st else "" for s in stages]
         cells += [str(r["queries_per_s"]), f"{st['total']['median'] / base:.2f}", str(r["peak_rss_mib"]),
                   str(r.get("map_keyframes", "")), str(r.get("map_mb_per_1000_keyframes", "")),
