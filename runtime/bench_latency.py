@@ -190,10 +190,13 @@ def breakdown_table(b: dict) -> str:
 
 
 def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, log=print) -> list[dict]:
-    """Run each configuration in a child process; ``map_for[features]`` is the map folder to use."""
+    """Run each configuration in a child process; ``map_for[(features, precision)]`` (or
+    ``map_for[features]``) is the map folder to use."""
     rows = []
     for c in configs:
-        spec = {"queries": str(queries), "map_path": str(map_for[c["features"]]), "features": c["features"],
+        key = (c["features"], c.get("precision") or "fp32")
+        mp = map_for[key] if key in map_for else map_for[c["features"]]
+        spec = {"queries": str(queries), "map_path": str(mp), "features": c["features"],
                 "threads": c.get("threads"), "alpha": c.get("alpha", 0.5), "topk": c.get("topk", 5),
                 "limit": limit, "precision": c.get("precision"), "engine": c.get("engine", "onnxruntime")}
         env = dict(os.environ)

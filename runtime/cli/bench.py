@@ -54,16 +54,22 @@ def cmd_latency(a) -> int:
     from .run import default_cache_dir, resolve_map
     feats = a.features.split(",")
     threads = [int(t) or None for t in a.threads.split(",")]
-    map_for = {f: resolve_map(a.map, f, a.global_desc, Path(a.cache or default_cache_dir()),
-                              log=lambda s: print(s, file=sys.stderr)) for f in feats}
-    configs = [{"features": f, "threads": t, "alpha": a.alpha, "topk": a.topk} for f in feats for t in threads]
-    rows = run_configs(a.queries, map_for, configs, limit=a.limit, log=lambda s: print(s, file=sys.stderr))
+    engines = a.engine.split(",")
+    precisions = a.precision.split(",")
+    log = lambda s: print(s, file=sys.stderr)  # noqa: E731
+    # one map per (features, precision): a frame directory is built and cached once per pair
+    map_for = {(f, p): resolve_map(a.map, f, a.global_desc, Path(a.cache or default_cache_dir()), log=log,
+                                   precision=p) for f in feats for p in precisions}
+    configs = [{"features": f, "threads": t, "alpha": a.alpha, "topk": a.topk, "engine": e, "precision": p}
+               for f in feats for p in precisions for e in engines for t in threads]
+    rows = run_configs(a.queries, map_for, configs, limit=a.limit, log=log)
     print(stage_table(rows))
     if a.json:
         Path(a.json).write_text(json.dumps({"latency": rows}, indent=1) + "\n")
     if a.plot:
         from ..bench_plot import bar_chart
-        groups = {f"{r['features']} t={r['threads'] or 'all'}": {k: v["median"] for k, v in r["stages_ms"].items()
+        groups = {f"{r['features']} {r.get('engine', 'onnxruntime')} {r.get('precision', 'fp32')} "
+                  f"t={r['threads'] or 'all'}": {k: v["median"] for k, v in r["stages_ms"].items()
                                                                  if k not in ("total",) and "." not in k}
                   for r in rows}
         bar_chart(groups, a.plot, "Median latency per stage (ms)", "ms")
@@ -114,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", required=True, help="map folder, or frame directory (built and cached per backend)")
     p.add_argument("--features", default="xfeat", help="local backends, comma-separated (xfeat,sift,asift,orb)")
     p.add_argument("--threads", default="0", help="thread counts, comma-separated; 0 = all cores")
+    p.add_argument("--engine", default="onnxruntime",
+                   help="ONNX engines, comma-separated: onnxruntime, openvino (needs the openvino extra)")
+    p.add_argument("--precision", default="fp32",
+                   help="model precisions, comma-separated: fp32, fp16, int8 (a map per precision: give a "
+                        "frame directory as --map to build and cache them)")
     p.add_argument("--alpha", default=0.5, type=lambda s: s if s == "auto" else float(s))
     p.add_argument("--topk", type=int, default=5)
     p.add_argument("--limit", type=int, default=100, help="queries measured (spread over the folder)")
