@@ -178,8 +178,11 @@ def to_mm(depth_m: np.ndarray) -> np.ndarray:
 
 
 def save_map(path, header: dict, arrays: dict) -> Path:
-    """Write a map folder atomically (a temporary sibling renamed into place)."""
+    """Write a map folder atomically (a temporary sibling renamed into place). A symbolic link is
+    followed: the map is written where it points (even when that does not exist yet)."""
     path = Path(path)
+    if path.is_symlink():
+        path = path.resolve()
     missing = [a for a in ARRAYS if a not in arrays]
     if missing:
         raise ValueError(f"save_map: missing arrays {missing}")

@@ -120,3 +120,18 @@ def test_info_cli(small_map, capsys):
     assert map_main(["info", str(path)]) == 0
     out = capsys.readouterr().out
     assert "keyframes       12" in out and "orb" in out and "auto alpha" in out
+
+
+def test_save_follows_a_symbolic_link_even_a_dangling_one(small_map, tmp_path):
+    """reloc-map build --out LINK writes the map where LINK points (it used to fail in os.replace)."""
+    from rgbd_reloc.runtime.mapfile import ARRAYS, save_map
+    m = load_map(small_map[1])
+    arrays = {a: np.asarray(getattr(m, a)) for a in ARRAYS}
+    link = tmp_path / "link.map"
+    link.symlink_to(tmp_path / "target.map")           # the target does not exist yet
+    save_map(link, m.header, arrays)
+    assert link.is_symlink() and (tmp_path / "target.map" / "header.json").is_file()
+    again = load_map(link)
+    assert np.array_equal(again.T_wc, m.T_wc) and len(again) == len(m)
+    save_map(link, m.header, arrays)                     # and replaces a map behind a link
+    assert link.is_symlink() and len(load_map(link)) == len(m)
