@@ -112,7 +112,7 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
             "map_bytes": size, "map_mb_per_1000_keyframes": round(size / 1e6 * 1000.0 / max(K, 1), 1),
             "queries_per_s": round(1000.0 / float(total.mean()), 2),
             "rss_mib": {"start": rss_start, "localizer_loaded": rss_loaded, "end": rss_end},
-            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+            "peak_rss_mib": rss_end["peak"],  # VmHWM: ru_maxrss would carry the parent's peak over fork+exec
             "stages_ms": {k: _percentiles(v) for k, v in stages.items()}}
 
 
@@ -175,7 +175,7 @@ def memory_breakdown(queries: str, map_path: str, precision: str | None = None, 
             "median_query_ms": round(float(np.median(query_ms)), 1) if query_ms else None,
             "views_cached": len(getattr(loc, "_views", getattr(loc, "views", []))),
             "stages": [{"stage": name, **r} for name, r in stages],
-            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
+            "peak_rss_mib": rss_mib()["peak"]}
 
 
 def breakdown_table(b: dict) -> str:
