@@ -27,10 +27,16 @@ QUERY_IDX = (2, 33, 61, 88, 117, 146)
 # Peak-RSS map: 100 keyframes spread over the whole kitchen, XFeat 2000 + NetVLAD (as shipped).
 RSS_MAP_IDX = range(0, 1000, 10)
 RSS_QUERY_IDX = (5, 155, 305, 455, 605, 755, 905)
-# Measured (docs/bench_memory.md), 2-core machine, 2 threads: lazy views 236-242 MiB peak with
-# this map and these queries; every view built up front (the former Localizer) 302-306 MiB.
-# The bound leaves 28-34 MiB (12-15 %) above the lazy figure and sits 32-36 MiB under the eager one.
-RSS_BOUND_MIB = 270
+# Measured (docs/bench_memory.md), 2-core machine, 2 threads, this map and these queries. Private
+# (anonymous) memory after the queries: lazy views 172-173 MiB, every view built up front (the former
+# Localizer) 237-238 MiB, the same in the development venv and in a fresh CI venv. The file-backed
+# part of RSS (shared libraries, the mapped map) is not the code's doing and depends on the page
+# cache: 66 MiB in the development venv, 106 MiB in a freshly installed one (its libraries' pages
+# are all cached, so the kernel maps more of them per fault), which once pushed a bound on the total
+# over. So the tight bound is on private memory: 33 MiB (19 %) above lazy, 32 MiB under eager; the
+# total peak is held to the product's goal (400 MB).
+ANON_BOUND_MIB = 205
+RSS_BOUND_MIB = 381       # 400 MB
 
 
 def _subset(src, indices) -> FrameSource:
@@ -145,8 +151,9 @@ def test_peak_rss_of_a_localizing_process_stays_under_the_bound(rss_map, kitchen
     lazy = _child_peak(rss_map, kitchen_dir, "lazy")
     assert lazy["ok"] >= 5, lazy
     assert lazy["views"] <= 16
+    assert lazy["anon"] <= ANON_BOUND_MIB, f"private memory {lazy['anon']} MiB over {ANON_BOUND_MIB} MiB: {lazy}"
     assert lazy["peak"] <= RSS_BOUND_MIB, f"peak RSS {lazy['peak']} MiB over the {RSS_BOUND_MIB} MiB bound: {lazy}"
     # The bound is tight enough to catch the former behaviour: every keyframe's view resident.
     eager = _child_peak(rss_map, kitchen_dir, "eager")
     assert eager["views"] == len(RSS_MAP_IDX)
-    assert eager["peak"] > RSS_BOUND_MIB, eager
+    assert eager["anon"] > ANON_BOUND_MIB, eager
