@@ -33,7 +33,7 @@ from .search_index import FusedIndex
 OPENCV_BACKENDS = ("sift", "asift", "orb")
 ONNX_BACKENDS = ("xfeat", "superpoint")
 BACKENDS = ONNX_BACKENDS + OPENCV_BACKENDS
-GLOBAL_KINDS = ("thumbnail", "netvlad")
+GLOBAL_KINDS = ("thumbnail", "netvlad", "hybrid")
 # Retrieved keyframes within 10 cm and 10 degrees of a better-ranked one are passed over: on
 # kitchen-hard with thumbnail descriptors this lifts recall@5 from 76 % to 92 % (BENCHMARKS.md).
 DIVERSITY = (0.10, 10.0)
@@ -105,8 +105,9 @@ def make_local_extractor(name: str, max_features: int = 2000, threads: int | Non
 
 def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None, precision: str = "fp32",
                             engine: str = "onnxruntime"):
-    """The (rgb, depth) global descriptor pair: ``thumbnail`` (classical) or ``netvlad`` (ONNX models/,
-    the ``precision`` variant: fp32, fp16 or int8, run by ``engine``; ``thumbnail`` ignores both)."""
+    """The (rgb, depth) global descriptor pair: ``thumbnail`` (classical), ``netvlad`` (ONNX models/,
+    the ``precision`` variant: fp32, fp16 or int8, run by ``engine``; ``thumbnail`` ignores both), or
+    ``hybrid``: the NetVLAD RGB branch with the classical depth thumbnail (BENCHMARKS.md)."""
     _check_precision(precision)
     if kind == "thumbnail":
         from .thumbnail import ThumbnailDepth, ThumbnailRGB
@@ -117,18 +118,27 @@ def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None,
         # default_model_path names the missing file and how to regenerate it.
         return tuple(GlobalDescriptor(default_model_path(k, precision), threads=threads, engine=engine)
                      for k in ("global-rgb", "global-depth"))
+    if kind == "hybrid":
+        from .global_desc import GlobalDescriptor
+        from .onnx_model import default_model_path
+        from .thumbnail import ThumbnailDepth
+        return (GlobalDescriptor(default_model_path("global-rgb", precision), threads=threads, engine=engine),
+                ThumbnailDepth())
     raise ValueError(f"unknown global descriptor {kind!r}; one of {', '.join(GLOBAL_KINDS)}")
 
 
 def default_global() -> str:
-    """``netvlad`` when both ONNX global models are installed, else ``thumbnail``."""
+    """``hybrid`` (NetVLAD RGB + depth thumbnail) when the ONNX RGB branch is installed, else ``thumbnail``.
+
+    Against ``netvlad`` (both branches learned) on the kitchen protocols, alpha auto: the same full
+    success on kitchen-easy, -hard, -im, -dark, one point more on -black and 86 % against 71 % on
+    -nocolor, where retrieval rests on the depth branch (BENCHMARKS.md)."""
     from .onnx_model import default_model_path
     try:
-        for k in ("global-rgb", "global-depth"):
-            default_model_path(k)
+        default_model_path("global-rgb")
     except (FileNotFoundError, ValueError):
         return "thumbnail"
-    return "netvlad"
+    return "hybrid"
 
 
 # --------------------------------------------------------------------------- the API

@@ -9,7 +9,7 @@ import pytest
 
 from rgbd_reloc.runtime.cli.map import main as map_main
 from rgbd_reloc.runtime.frames import FrameSource, FrameWriter, open_frames
-from rgbd_reloc.runtime.geometry import inv_se3, project, transform
+from rgbd_reloc.runtime.geometry import inv_se3, project, transform, translation_error
 from rgbd_reloc.runtime.localizer import Localizer
 from rgbd_reloc.runtime.mapfile import (MapFormatError, MapMismatchError, build_map, load_map, select_keyframes,
                                         small_depth)
@@ -135,3 +135,23 @@ def test_save_follows_a_symbolic_link_even_a_dangling_one(small_map, tmp_path):
     assert np.array_equal(again.T_wc, m.T_wc) and len(again) == len(m)
     save_map(link, m.header, arrays)                     # and replaces a map behind a link
     assert link.is_symlink() and len(load_map(link)) == len(m)
+
+
+def test_hybrid_global_pairs_the_netvlad_rgb_branch_with_the_depth_thumbnail(kitchen_dir, tmp_path):
+    """The default global kind: NetVLAD (ONNX) for colour, the classical thumbnail for depth; recorded per branch."""
+    from rgbd_reloc.runtime.localizer import default_global
+    assert default_global() == "hybrid"
+    frames = kitchen_subset(kitchen_dir, range(0, 60, 5))
+    out = build_map(frames, tmp_path / "h.map", features="orb", global_desc="hybrid", max_features=500,
+                    calib_frames=6)
+    h = load_map(out).header["global"]
+    assert h["type"] == "hybrid"
+    assert h["rgb"]["name"] == "netvlad-xfeat-rgb" and h["rgb"]["sha256"]
+    assert h["depth"]["name"].startswith("thumbnail")
+    m = load_map(out)
+    assert m.global_rgb.shape == (12, 4096) and m.global_depth.shape[0] == 12
+    loc = Localizer.from_map(out, alpha="auto", topk=3)
+    q = open_frames(kitchen_dir)[17]
+    res = loc.localize(q.color(), q.depth(), q.intrinsics)
+    assert res.ok, res.reason
+    assert translation_error(res.pose, q.pose) < 0.05

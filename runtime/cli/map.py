@@ -101,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=BACKENDS, default=None,
                    help="local feature backend (default: xfeat when its ONNX model is installed, else sift)")
     p.add_argument("--global", dest="global_desc", choices=GLOBAL_KINDS, default=None,
-                   help="global descriptors (default: netvlad when its ONNX models are installed, else thumbnail)")
+                   help="global descriptors: hybrid (NetVLAD RGB + depth thumbnail; the default when the ONNX RGB "
+                        "branch is installed), netvlad (both learned), thumbnail (classical)")
     p.add_argument("--max-features", type=int, default=2000, help="keypoints per keyframe (default 2000)")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="ONNX model variants to build with: models/<stem>.<precision>.onnx (default fp32)")

@@ -60,7 +60,7 @@ def _models_tag(features: str, global_desc: str, precision: str = "fp32") -> str
     with, so that a cached map is rebuilt, not refused, after the models change."""
     from ..onnx_model import default_model_path, sha256_file
     kinds = ([features] if features in ("xfeat", "superpoint") else []) + \
-        (["global-rgb", "global-depth"] if global_desc == "netvlad" else [])
+        {"netvlad": ["global-rgb", "global-depth"], "hybrid": ["global-rgb"]}.get(global_desc, [])
     h = hashlib.sha256()
     for kind in kinds:
         try:
@@ -253,8 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="local features; must be the map's (default: the map's, or for a frame directory xfeat "
                          "when its model is installed, else sift)")
     ap.add_argument("--global", dest="global_desc", choices=GLOBAL_KINDS, default=None,
-                    help="global descriptors when a map is built from frames (default: netvlad if installed, "
-                         "else thumbnail)")
+                    help="global descriptors when a map is built from frames: hybrid (NetVLAD RGB + depth "
+                         "thumbnail; default when the ONNX RGB branch is installed), netvlad, thumbnail")
     ap.add_argument("--alpha", default="0.5", help="Net-AF weight of RGB in [0, 1], or 'auto' (default 0.5)")
     ap.add_argument("--topk", type=int, default=5, help="keyframes retrieved per query (default 5)")
     ap.add_argument("--precision", choices=PRECISIONS, default=None,
