@@ -1,6 +1,10 @@
 """Latency of an exported model vs torch eager, same inputs, same run.
 
+    python -m rgbd_reloc.export.bench models QUERIES [reloc-bench models options]
     python -m rgbd_reloc.export.bench --model models/xfeat.onnx --threads 2 --runs 20
+
+``models``: ``reloc-bench models`` (runtime/bench_models.py) with this module's ``TorchTwins``, so
+its table has the torch eager rows, ratios, parity and profiles.
 
 Prints the median / p90 milliseconds of: onnxruntime dense inference, the whole extractor
 (preprocessing, onnxruntime, NumPy NMS/top-k/sampling) and torch eager dense inference of the same
@@ -244,6 +248,39 @@ def torch_runner(network: str, onnx_path, xfeat_weights=None, checkpoint=None) -
     return TorchRunner(module, names), what
 
 
+class TorchTwins:
+    """The export side's half of ``reloc-bench models``: torch eager twins of the shipped networks,
+    handed to ``rgbd_reloc.runtime.bench_models.bench_models(twins=...)`` (the runtime never imports
+    torch or this package)."""
+
+    profile = staticmethod(profile_torch)
+
+    @property
+    def version(self) -> str:
+        import torch
+        return torch.__version__
+
+    def runners(self, networks, model_path, xfeat_weights=None, checkpoints=None, log=print):
+        """({network: (TorchRunner, description)}, note or None); ``model_path(net, "fp32")`` is the
+        ONNX file whose output names (and, for the global branches, weights) the twin takes."""
+        try:
+            import torch  # noqa: F401
+        except ImportError as e:
+            return {}, f"torch eager rows skipped: torch is not importable here ({e})"
+        if xfeat_weights is None:
+            from .onnx_export import shared_dir
+            xfeat_weights = shared_dir() / "weights" / "xfeat" / "xfeat.pt"
+        runners, notes = {}, []
+        for net in networks:
+            if net == "xfeat" and not Path(xfeat_weights).is_file():
+                notes.append(f"xfeat torch eager row skipped: XFeat weights not found ({xfeat_weights})")
+                continue
+            runner, what = torch_runner(net, model_path(net, "fp32"), xfeat_weights, (checkpoints or {}).get(net))
+            log(f"torch eager {net}: {what}")
+            runners[net] = (runner, what)
+        return runners, "; ".join(notes) or None
+
+
 def pair_pose(ex, src, i0: int, gap: int = 10) -> dict:
     """Frames i0 and i0 + gap of ``src``: mutual-NN matches (the runtime's matcher, no ratio test),
     lifted with depth, RANSAC-Kabsch at 3 cm; inliers and error against the ground-truth motion."""
@@ -285,6 +322,13 @@ def pair_report(model_path, src, starts=(0, 300, 600, 900), gap: int = 10, threa
 
 
 def main(argv=None) -> int:
+    """``models ...``: ``reloc-bench models`` with the torch eager rows (the same options); otherwise
+    the XFeat latency / pair-inlier checks below."""
+    import sys
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["models"]:
+        from rgbd_reloc.runtime.cli.bench import main as bench_main
+        return bench_main(argv, twins=TorchTwins(), prog="python -m rgbd_reloc.export.bench")
     from rgbd_reloc.runtime.frames import open_frames
 
     from .onnx_export import default_models_dir, shared_dir

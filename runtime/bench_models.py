@@ -8,9 +8,10 @@ One run, one process, the same real frames for everything:
   fp32 files once more under OpenVINO's bf16 precision hint (``openvino-bf16``: what OpenVINO
   picks by itself on CPUs with bf16 support; not f32 parity);
 - ``xfeat`` also as the whole extractor (preprocessing + network + NumPy post-processing);
-- PyTorch eager running the same networks on the same input tensors (``rgbd_reloc.export.bench``,
-  imported only here, inside a function: the runtime itself never needs torch; without torch
-  those rows are skipped with a note);
+- PyTorch eager running the same networks on the same input tensors, when the caller hands in
+  the export side's twins (``twins=rgbd_reloc.export.bench.TorchTwins()``; the command
+  ``python -m rgbd_reloc.export.bench models ...`` does). The runtime never imports torch or the
+  export side: ``reloc-bench models`` alone skips those rows with a note;
 - the classical OpenCV extractors through the runtime's own factory (``orb``, ``sift``, ``asift``).
 
 Every variant exists at each thread count asked for. The measurement is interleaved: in each
@@ -109,32 +110,24 @@ def _openvino_version():
     return openvino.__version__
 
 
-def _torch_side(networks, inputs, model_path, xfeat_weights, checkpoints, log):
-    """{network: (TorchRunner, description)} or a note why there is none."""
-    try:
-        import torch  # noqa: F401
-        from rgbd_reloc.export.bench import torch_runner
-    except ImportError as e:
-        return {}, f"torch eager rows skipped: torch (the export side) is not importable here ({e})"
-    if xfeat_weights is None:
-        try:
-            from rgbd_reloc.export.onnx_export import shared_dir
-            xfeat_weights = shared_dir() / "weights" / "xfeat" / "xfeat.pt"
-        except Exception:  # noqa: BLE001
-            xfeat_weights = None
-    runners, notes = {}, []
-    for net in networks:
-        if net == "xfeat" and (xfeat_weights is None or not Path(xfeat_weights).is_file()):
-            notes.append(f"xfeat torch eager row skipped: XFeat weights not found ({xfeat_weights})")
-            continue
-        runner, what = torch_runner(net, model_path(net, "fp32"), xfeat_weights, (checkpoints or {}).get(net))
-        log(f"torch eager {net}: {what}")
-        runners[net] = (runner, what)
-    return runners, "; ".join(notes) or None
+NO_TWINS = ("torch eager rows skipped: they come from the export side, which the runtime does not import "
+            "(python -m rgbd_reloc.export.bench models ..., the same options)")
+
+
+def _twin_side(twins, networks, model_path, xfeat_weights, checkpoints, log):
+    """{network: (runner, description)} from the export side's eager twins, or a note why there is none.
+
+    ``twins`` (``rgbd_reloc.export.bench.TorchTwins``) has ``runners(networks, model_path,
+    xfeat_weights, checkpoints, log) -> (dict, note)``, ``profile(runner, x, threads) -> dict`` and
+    ``version``; a runner is called on the network input and has ``outputs(x)`` and ``set_threads(n)``."""
+    if twins is None:
+        return {}, NO_TWINS
+    return twins.runners(networks, model_path, xfeat_weights, checkpoints, log)
 
 
 def build_variants(frames, networks=NETWORKS, precisions=PRECISIONS, threads=(1, 2), backends=BACKENDS,
-                   max_features: int = 2000, xfeat_weights=None, checkpoints=None, opencv=OPENCV, log=print):
+                   max_features: int = 2000, xfeat_weights=None, checkpoints=None, opencv=OPENCV, log=print,
+                   twins=None):
     """(variants, context): the callables to time and what the report needs besides times."""
     from .local_onnx import OnnxLocalExtractor
     from .onnx_model import OnnxModel, default_model_path
@@ -183,7 +176,7 @@ def build_variants(frames, networks=NETWORKS, precisions=PRECISIONS, threads=(1,
     runners = {}
     sources = {net: f"{files.get(net + '/fp32')} (+ fp16, int8)" for net in networks}
     if "torch" in backends:
-        runners, note = _torch_side(networks, inputs, model_path, xfeat_weights, checkpoints, log)
+        runners, note = _twin_side(twins, networks, model_path, xfeat_weights, checkpoints, log)
         if note:
             notes.append(note)
         for net, (runner, what) in runners.items():
@@ -203,7 +196,7 @@ def build_variants(frames, networks=NETWORKS, precisions=PRECISIONS, threads=(1,
             runner.set_threads(t)
             break   # torch's thread count is process-wide: once is enough
 
-    ctx = {"inputs": inputs, "ref_models": ref_models, "runners": runners, "notes": notes,
+    ctx = {"inputs": inputs, "ref_models": ref_models, "runners": runners, "twins": twins, "notes": notes,
            "sources": sources, "set_threads": set_threads, "files": files}
     return variants, ctx
 
@@ -368,8 +361,9 @@ def compute_ratios(rows: list[dict], threads) -> list[dict]:
 def bench_models(queries, networks=NETWORKS, precisions=PRECISIONS, threads="1,0", backends=BACKENDS,
                  runs: int = 30, limit: int = 10, max_features: int = 2000, warmup: int = 3, gap_ms: float = 5.0,
                  xfeat_weights=None, checkpoints=None, opencv=OPENCV, profile: bool | str = "auto",
-                 command: str | None = None, log=print) -> dict:
-    """Measure everything (see the module doc); returns the JSON-able result."""
+                 command: str | None = None, log=print, twins=None) -> dict:
+    """Measure everything (see the module doc); returns the JSON-able result. ``twins``: the export
+    side's eager twins (None: no torch rows)."""
     threads = resolve_threads(threads)
     for b in backends:
         if b not in BACKENDS:
@@ -382,7 +376,7 @@ def bench_models(queries, networks=NETWORKS, precisions=PRECISIONS, threads="1,0
     frames = load_frames(queries, limit)
     log(f"{len(frames)} frames from {queries} ({frames[0]['color'].shape[1]}x{frames[0]['color'].shape[0]})")
     variants, ctx = build_variants(frames, networks, precisions, threads, backends, max_features,
-                                   xfeat_weights, checkpoints, opencv, log)
+                                   xfeat_weights, checkpoints, opencv, log, twins)
     for n in ctx["notes"]:
         log(f"note: {n}")
     log(f"{len(variants)} variants, {runs} interleaved rounds (+{warmup} warm-up), threads {threads}")
@@ -402,8 +396,7 @@ def bench_models(queries, networks=NETWORKS, precisions=PRECISIONS, threads="1,0
                     log(f"profiling onnxruntime {net} fp32 at {t} thread(s) ...")
                     entry = dict(network=net, **profile_ort(ctx["ref_models"][net].path, ctx["inputs"][net][0], t))
                     if net in ctx["runners"]:
-                        from rgbd_reloc.export.bench import profile_torch
-                        entry["torch"] = profile_torch(ctx["runners"][net][0], ctx["inputs"][net][0], t)
+                        entry["torch"] = twins.profile(ctx["runners"][net][0], ctx["inputs"][net][0], t)
                     if "openvino" in backends and _openvino_version() is not None:
                         entry["openvino"] = profile_openvino(ctx["ref_models"][net].path, ctx["inputs"][net][0], t)
                     prof.append(entry)
@@ -411,8 +404,7 @@ def bench_models(queries, networks=NETWORKS, precisions=PRECISIONS, threads="1,0
     info = machine_info()
     info["openvino"] = _openvino_version()
     if ctx["runners"]:
-        import torch
-        info["torch"] = torch.__version__
+        info["torch"] = twins.version
     return {"format": "rgbd-reloc-bench-models/1", "command": command, "queries": str(queries),
             "frames": [f["name"] for f in frames], "input_size": list(frames[0]["color"].shape[:2][::-1]),
             "runs": runs, "warmup": warmup, "gap_ms": gap_ms, "threads": threads, "max_features": max_features,

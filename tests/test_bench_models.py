@@ -1,5 +1,6 @@
-"""reloc-bench models (runtime/bench_models.py) and what it rests on: the torch eager twins of the
-shipped networks (export/bench.py) and OnnxModel's OpenVINO backend, on the real models in
+"""reloc-bench models (runtime/bench_models.py; with torch rows through ``python -m
+rgbd_reloc.export.bench models``) and what it rests on: the torch eager twins of the shipped
+networks (export/bench.py) and OnnxModel's OpenVINO backend, on the real models in
 models/ and real kitchen-hard query frames written by the shared protocol tool. No speed is
 asserted: only that every row is measured and that the outputs agree."""
 from __future__ import annotations
@@ -64,7 +65,7 @@ def _has_openvino() -> bool:
 
 def test_models_command_measures_every_row(hard_query, xfeat_weights, tmp_path, capsys):
     pytest.importorskip("torch")
-    from rgbd_reloc.runtime.cli.bench import main
+    from rgbd_reloc.export.bench import main     # reloc-bench models with the export side's torch twins
     out = tmp_path / "models.json"
     assert main(["models", str(hard_query), "--runs", "2", "--limit", "2", "--warmup", "1", "--gap-ms", "0",
                  "--threads", "1,0", "--xfeat-weights", str(xfeat_weights), "--profile", "off",
@@ -102,7 +103,7 @@ def test_models_command_measures_every_row(hard_query, xfeat_weights, tmp_path, 
 
 def test_models_command_profiles_onnxruntime_and_torch(hard_query, tmp_path, capsys):
     pytest.importorskip("torch")
-    from rgbd_reloc.runtime.cli.bench import main
+    from rgbd_reloc.export.bench import main     # reloc-bench models with the export side's torch twins
     out = tmp_path / "p.json"
     assert main(["models", str(hard_query), "--runs", "2", "--limit", "1", "--warmup", "0", "--threads", "1",
                  "--networks", "global-rgb,global-depth", "--precisions", "fp32", "--backends", "onnxruntime,openvino,torch",

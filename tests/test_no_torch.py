@@ -49,3 +49,29 @@ def test_frames_cli_runs_without_torch(tum_dir, tmp_path):
     """)
     assert r.returncode == 0, r.stderr
     assert "frames        30" in r.stdout
+
+
+def test_no_runtime_source_imports_torch_or_the_export_side():
+    """Not even lazily inside a function: the data flows export -> runtime, never back (DESIGN.md)."""
+    import ast
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1] / "runtime"
+    bad = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                depth = len(path.relative_to(root).parts)     # runtime/x.py: 1, runtime/cli/x.py: 2
+                if node.level == 0:
+                    names = [node.module or ""]
+                elif node.level > depth:                       # climbs out of runtime: a sibling package
+                    names = ["rgbd_reloc." + (node.module or "")]
+                else:
+                    continue
+            else:
+                continue
+            for n in names:
+                if n == "torch" or n.startswith("torch.") or n.startswith("rgbd_reloc.export"):
+                    bad.append(f"{path.relative_to(root.parent)}:{node.lineno} imports {n}")
+    assert not bad, bad

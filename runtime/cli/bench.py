@@ -11,9 +11,10 @@
 
   reloc-bench models QUERIES [--runs 30] [--limit 10] [--threads 1,0] [--backends ...]
       each shipped network (xfeat, global-rgb, global-depth) at fp32/fp16/int8 under onnxruntime
-      and OpenVINO, the same networks in torch eager, the xfeat extractor whole and the OpenCV
-      extractors (orb, sift, asift), interleaved in one process on the same frames: median/p90,
-      ratios, parity against onnxruntime fp32, load average, optional onnxruntime profile
+      and OpenVINO, the xfeat extractor whole and the OpenCV extractors (orb, sift, asift),
+      interleaved in one process on the same frames: median/p90, ratios, parity against
+      onnxruntime fp32, load average, optional onnxruntime profile. The torch eager rows come
+      from the export side: `python -m rgbd_reloc.export.bench models QUERIES ...` (same options)
 
 Results are printed as a Markdown table and written as JSON (--json) for BENCHMARKS.md.
 """
@@ -89,12 +90,12 @@ def cmd_models(a) -> int:
         print(f"{a.queries}: query frame folder not found", file=sys.stderr)
         return 2
     profile = {"auto": "auto", "all": "all", "off": False}[a.profile]
-    command = "reloc-bench models " + shlex.join(a.argv) if a.argv is not None else None
+    command = f"{a.prog} models " + shlex.join(a.argv) if a.argv is not None else None
     res = bench_models(a.queries, networks=a.networks.split(","), precisions=a.precisions.split(","),
                        threads=a.threads, backends=a.backends.split(","), runs=a.runs, limit=a.limit,
                        max_features=a.features, warmup=a.warmup, gap_ms=a.gap_ms, xfeat_weights=a.xfeat_weights,
                        checkpoints=checkpoints, opencv=a.opencv.split(",") if a.opencv else (),
-                       profile=profile, command=command, log=lambda s: print(s, file=sys.stderr))
+                       profile=profile, command=command, log=lambda s: print(s, file=sys.stderr), twins=a.twins)
     print(markdown(res))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
@@ -143,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precisions", default="fp32,fp16,int8")
     p.add_argument("--backends", default="onnxruntime,openvino,openvino-bf16,torch,opencv",
                    help="subset of onnxruntime,openvino,openvino-bf16,torch,opencv (openvino-bf16: the fp32 files "
-                        "under OpenVINO's bf16 precision hint; missing optional ones are skipped with a note)")
+                        "under OpenVINO's bf16 precision hint; torch only through python -m "
+                        "rgbd_reloc.export.bench models; missing optional ones are skipped with a note)")
     p.add_argument("--opencv", default="orb,sift,asift", help="OpenCV extractors (empty: none)")
     p.add_argument("--features", type=int, default=2000, help="keypoint cap of every local extractor")
     p.add_argument("--warmup", type=int, default=3, help="unmeasured rounds first")
@@ -158,10 +160,13 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
+def main(argv=None, twins=None, prog: str = "reloc-bench") -> int:
+    """``twins``: the export side's torch eager twins for ``models`` (``python -m
+    rgbd_reloc.export.bench models`` passes them; the runtime never imports torch)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     a = build_parser().parse_args(argv)
     a.argv = argv[1:] if argv and argv[0] == "models" else None
+    a.twins, a.prog = twins, prog
     return a.fn(a)
 
 
