@@ -118,6 +118,14 @@ class FrameSource(Sequence):
     def __iter__(self) -> Iterator[Frame]:
         return iter(self.frames)
 
+    def with_indices(self, indices) -> "FrameSource":
+        """The same directory restricted to the frames whose ``index`` is in ``indices``, in that order."""
+        by = {f.index: f for f in self.frames}
+        missing = [i for i in indices if i not in by]
+        if missing:
+            raise IndexError(f"{self.root}: no frames with index {missing[:5]}")
+        return FrameSource(self.root, self.layout, [by[i] for i in indices], self.intrinsics, self.depth_scale)
+
     @property
     def has_poses(self) -> bool:
         return any(f.pose is not None for f in self.frames)

@@ -173,3 +173,13 @@ def test_kitchen_poses_are_proper_rotations(kitchen_dir):
         raw = np.loadtxt(kitchen_dir / f"frame-{i:06d}.pose.txt")
         assert np.allclose(raw[:3, 3], src[i].pose[:3, 3])
         assert np.abs(raw[:3, :3] - R).max() < 1e-3     # the stored matrix was only slightly off
+
+
+def test_with_indices_selects_frames_by_index_in_the_given_order(kitchen_dir):
+    src = open_frames(kitchen_dir)
+    sub = src.with_indices([40, 0, 20])
+    assert [f.index for f in sub] == [40, 0, 20] and len(sub) == 3
+    assert sub.intrinsics == src.intrinsics and sub.layout == src.layout and sub.root == src.root
+    np.testing.assert_array_equal(sub[1].depth(), src[0].depth())
+    with pytest.raises(IndexError, match="no frames with index"):
+        src.with_indices([0, 5000])

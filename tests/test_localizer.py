@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rgbd_reloc.runtime.frames import FrameSource, open_frames
+from rgbd_reloc.runtime.frames import open_frames
 from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error
 from rgbd_reloc.runtime.localizer import Localizer
 from rgbd_reloc.runtime.mapfile import MapMismatchError, build_map
@@ -16,16 +16,11 @@ MAP_IDX = range(0, 150, 5)      # 30 keyframes
 QUERY_IDX = range(2, 150, 15)   # 10 queries, each 2 frames from a keyframe (kitchen-easy's spacing)
 
 
-def _subset(src, indices) -> FrameSource:
-    by = {f.index: f for f in src}
-    return FrameSource(src.root, src.layout, [by[i] for i in indices], src.intrinsics, src.depth_scale)
-
-
 @pytest.fixture(scope="module")
 def kitchen(kitchen_dir, tmp_path_factory):
     src = open_frames(kitchen_dir)
     path = tmp_path_factory.mktemp("loc") / "kitchen.map"
-    build_map(_subset(src, MAP_IDX), path, features="xfeat", max_features=1024, calib_frames=10)
+    build_map(src.with_indices(MAP_IDX), path, features="xfeat", max_features=1024, calib_frames=10)
     return src, path
 
 

@@ -8,22 +8,16 @@ import numpy as np
 import pytest
 
 from rgbd_reloc.runtime.cli.map import main as map_main
-from rgbd_reloc.runtime.frames import FrameSource, FrameWriter, open_frames
+from rgbd_reloc.runtime.frames import FrameWriter, open_frames
 from rgbd_reloc.runtime.geometry import inv_se3, project, transform, translation_error
 from rgbd_reloc.runtime.localizer import Localizer
 from rgbd_reloc.runtime.mapfile import (MapFormatError, MapMismatchError, build_map, load_map, select_keyframes,
                                         small_depth)
 
 
-def kitchen_subset(kitchen_dir, indices) -> FrameSource:
-    src = open_frames(kitchen_dir)
-    by_index = {f.index: f for f in src}
-    return FrameSource(src.root, src.layout, [by_index[i] for i in indices], src.intrinsics, src.depth_scale)
-
-
 @pytest.fixture(scope="module")
 def small_map(kitchen_dir, tmp_path_factory):
-    frames = kitchen_subset(kitchen_dir, range(0, 60, 5))
+    frames = open_frames(kitchen_dir).with_indices(range(0, 60, 5))
     out = tmp_path_factory.mktemp("map") / "k.map"
     build_map(frames, out, features="orb", max_features=500, calib_frames=6)
     return frames, out
@@ -141,7 +135,7 @@ def test_hybrid_global_pairs_the_netvlad_rgb_branch_with_the_depth_thumbnail(kit
     """The default global kind: NetVLAD (ONNX) for colour, the classical thumbnail for depth; recorded per branch."""
     from rgbd_reloc.runtime.localizer import default_global
     assert default_global() == "hybrid"
-    frames = kitchen_subset(kitchen_dir, range(0, 60, 5))
+    frames = open_frames(kitchen_dir).with_indices(range(0, 60, 5))
     out = build_map(frames, tmp_path / "h.map", features="orb", global_desc="hybrid", max_features=500,
                     calib_frames=6)
     h = load_map(out).header["global"]

@@ -17,7 +17,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from rgbd_reloc.runtime.frames import FrameSource, open_frames
+from rgbd_reloc.runtime.frames import open_frames
 from rgbd_reloc.runtime.localizer import Localizer
 from rgbd_reloc.runtime.mapfile import build_map, load_map, read_rows
 from rgbd_reloc.runtime.pose import KeyframeView
@@ -39,16 +39,11 @@ ANON_BOUND_MIB = 205
 RSS_BOUND_MIB = 381       # 400 MB
 
 
-def _subset(src, indices) -> FrameSource:
-    by = {f.index: f for f in src}
-    return FrameSource(src.root, src.layout, [by[i] for i in indices], src.intrinsics, src.depth_scale)
-
-
 @pytest.fixture(scope="module")
 def kitchen(kitchen_dir, tmp_path_factory):
     src = open_frames(kitchen_dir)
     path = tmp_path_factory.mktemp("mem") / "kitchen.map"
-    build_map(_subset(src, MAP_IDX), path, features="xfeat", max_features=1024, calib_frames=10)
+    build_map(src.with_indices(MAP_IDX), path, features="xfeat", max_features=1024, calib_frames=10)
     return src, path
 
 
@@ -131,7 +126,7 @@ _CHILD = textwrap.dedent("""
 def rss_map(kitchen_dir, tmp_path_factory):
     src = open_frames(kitchen_dir)
     path = tmp_path_factory.mktemp("rss") / "kitchen-100.map"
-    build_map(_subset(src, RSS_MAP_IDX), path, features="xfeat", global_desc="netvlad", max_features=2000,
+    build_map(src.with_indices(RSS_MAP_IDX), path, features="xfeat", global_desc="netvlad", max_features=2000,
               calibrate=True, calib_frames=10)
     return path
 

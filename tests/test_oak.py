@@ -28,7 +28,7 @@ except ImportError as e:  # pragma: no cover - depends on the environment
 
 from rgbd_reloc.runtime import oak
 from rgbd_reloc.runtime.camera import Intrinsics
-from rgbd_reloc.runtime.frames import FrameSource, FrameWriter, open_frames
+from rgbd_reloc.runtime.frames import FrameWriter, open_frames
 from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error
 
 BIN = Path(sys.executable).parent
@@ -39,11 +39,6 @@ NO_DEVICE = bool(not dai.Device.getAllAvailableDevices())
 @pytest.fixture(scope="module")
 def kitchen(kitchen_dir):
     return open_frames(kitchen_dir)
-
-
-def _subset(src, indices) -> FrameSource:
-    by = {f.index: f for f in src}
-    return FrameSource(src.root, src.layout, [by[i] for i in indices], src.intrinsics, src.depth_scale)
 
 
 def _psnr(a, b) -> float:
@@ -302,7 +297,7 @@ def test_a_synchronised_group_becomes_one_rgbd_frame(kitchen):
 
 
 def test_host_pipeline_replays_frames_through_sync_unchanged(kitchen):
-    src = _subset(kitchen, range(0, 60, 10))
+    src = kitchen.with_indices(range(0, 60, 10))
     got = list(oak.replay_frames(src, color_type="BGR888i"))
     assert len(got) == len(src)
     for fr, g in zip(src, got):
@@ -379,7 +374,7 @@ def test_a_stream_that_stops_pairing_ends_with_a_message_not_a_hang():
 def test_reloc_record_dry_run_writes_a_native_directory(kitchen, tmp_path, capsys):
     from rgbd_reloc.runtime.cli.record import main
     src_dir = tmp_path / "walk"
-    src = _subset(kitchen, [0, 1, 2, 3, 4])
+    src = kitchen.with_indices([0, 1, 2, 3, 4])
     with FrameWriter(src_dir, src.intrinsics) as w:
         for fr in src:
             w.add(fr.color_path, fr.depth(), fr.timestamp)
@@ -407,14 +402,14 @@ def small_map(kitchen, tmp_path_factory) -> Path:
     """A real map of 20 kitchen keyframes (SIFT, thumbnails): about 10 s to build here."""
     from rgbd_reloc.runtime.mapfile import build_map
     mp = tmp_path_factory.mktemp("oakmap") / "k.map"
-    build_map(_subset(kitchen, range(0, 100, 5)), mp, features="sift", max_features=1000, calib_frames=5)
+    build_map(kitchen.with_indices(range(0, 100, 5)), mp, features="sift", max_features=1000, calib_frames=5)
     return mp
 
 
 def test_live_loop_localizes_replayed_frames(kitchen, small_map, tmp_path):
     from rgbd_reloc.runtime.live import run_live
     mp = small_map
-    queries = _subset(kitchen, range(2, 100, 24))
+    queries = kitchen.with_indices(range(2, 100, 24))
     qdir = tmp_path / "q"
     with FrameWriter(qdir, queries.intrinsics) as w:
         for fr in queries:
@@ -543,7 +538,7 @@ def test_the_device_pipeline_uses_only_names_this_depthai_has():
 def test_poses_from_a_robot_trajectory_are_attached_to_a_recording(kitchen, tmp_path):
     from rgbd_reloc.runtime.cli.record import main
     from rgbd_reloc.runtime.geometry import inv_se3, quat_from_R, se3, rotvec_to_R, write_tum_trajectory
-    src = _subset(kitchen, range(0, 21))
+    src = kitchen.with_indices(range(0, 21))
     rec = tmp_path / "walk"
     with FrameWriter(rec, src.intrinsics) as w:
         for fr in src:

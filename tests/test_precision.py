@@ -15,7 +15,7 @@ import pytest
 from rgbd_reloc.runtime.cli.map import main as map_main
 from rgbd_reloc.runtime.cli.run import main as run_main
 from rgbd_reloc.runtime.cli.run import resolve_map
-from rgbd_reloc.runtime.frames import FrameSource, FrameWriter, open_frames
+from rgbd_reloc.runtime.frames import FrameWriter, open_frames
 from rgbd_reloc.runtime.localizer import Localizer, make_global_descriptors, make_local_extractor
 from rgbd_reloc.runtime.mapfile import MapMismatchError, build_map, load_map
 from rgbd_reloc.runtime.onnx_model import default_model_path, sha256_file
@@ -24,16 +24,11 @@ MAP_IDX = range(0, 40, 5)      # 8 keyframes
 QUERY_IDX = (2, 17)
 
 
-def _subset(src, indices) -> FrameSource:
-    by = {f.index: f for f in src}
-    return FrameSource(src.root, src.layout, [by[i] for i in indices], src.intrinsics, src.depth_scale)
-
-
 @pytest.fixture(scope="module")
 def int8_map(kitchen_dir, tmp_path_factory):
     src = open_frames(kitchen_dir)
     path = tmp_path_factory.mktemp("prec") / "int8.map"
-    build_map(_subset(src, MAP_IDX), path, features="xfeat", global_desc="netvlad", max_features=500,
+    build_map(src.with_indices(MAP_IDX), path, features="xfeat", global_desc="netvlad", max_features=500,
               calibrate=False, precision="int8")
     return src, path
 
