@@ -304,44 +304,49 @@ def _solve(query_feats, query_depth, intr, qi, Xw, conf: PoseConfig):
     return T, inl, rmse, "pnp", uv
 
 
-def _early_exit(query_feats, query_depth, intr, cands, conf: PoseConfig):
-    """The first candidate's correspondences and pose when they alone are strong enough, else None."""
-    if conf.early_inliers <= 0 or len(cands) < 2 or query_depth is None:
-        return None
-    qi, Xw, ci = pool_correspondences(query_feats, cands, conf, which={0})
+def _strong_alone(query_feats, query_depth, intr, qi, Xw, conf: PoseConfig):
+    """The 3D-3D solution of the first candidate's matches when it passes the early-exit bar, else None."""
     if len(qi) < max(conf.min_correspondences, conf.early_inliers):
-        return qi, Xw, ci, None
+        return None
     T, inl, rmse, method, uv = _solve(query_feats, query_depth, intr, qi, Xw, conf)
     if T is None or method != "kabsch":
-        return qi, Xw, ci, None
+        return None
     uniq = len(np.unique(qi[inl]))
     if uniq >= conf.early_inliers and uniq / max(len(np.unique(qi)), 1) >= conf.early_ratio:
-        return qi, Xw, ci, (T, inl, rmse, method, uv)
-    return qi, Xw, ci, None
+        return T, inl, rmse, method, uv
+    return None
+
+
+def _add_ms(timings: dict, key: str, t0: float) -> float:
+    """Add the milliseconds since ``t0`` to ``timings[key]``; returns now."""
+    t = time.perf_counter()
+    timings[key] = timings.get(key, 0.0) + (t - t0) * 1e3
+    return t
 
 
 def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings) -> PoseEstimate:
     t0 = time.perf_counter()
-    first = _early_exit(query_feats, query_depth, intr, cands, conf)
     solved = None
-    if first is not None and first[3] is not None:
-        qi, Xw, ci, solved = first
-    elif first is not None:
-        # the first candidate's matches are kept; the others are matched and pooled with them
-        rest = pool_correspondences(query_feats, cands, conf, which=set(range(1, len(cands))))
-        qi, Xw, ci = (np.concatenate([a, b]) for a, b in zip(first[:3], rest))
+    if conf.early_inliers > 0 and len(cands) >= 2 and query_depth is not None:
+        # early exit: the first candidate alone; when it is not enough, its matches are kept and
+        # pooled with the others'
+        qi, Xw, ci = pool_correspondences(query_feats, cands, conf, which={0})
+        t0 = _add_ms(timings, "match", t0)
+        solved = _strong_alone(query_feats, query_depth, intr, qi, Xw, conf)
+        t0 = _add_ms(timings, "kabsch", t0)
+        if solved is None:
+            rest = pool_correspondences(query_feats, cands, conf, which=set(range(1, len(cands))))
+            qi, Xw, ci = (np.concatenate([a, b]) for a, b in zip((qi, Xw, ci), rest))
     else:
         qi, Xw, ci = pool_correspondences(query_feats, cands, conf)
-    t1 = time.perf_counter()
-    timings["match"] = (t1 - t0) * 1e3
+    t1 = _add_ms(timings, "match", t0)
     n = len(qi)
     base = dict(num_correspondences=n, timings=timings)
     if n < conf.min_correspondences:
         return PoseEstimate(False, None, reason=f"too few matches ({n} < {conf.min_correspondences})",
                             method="kabsch" if query_depth is not None else "pnp", **base)
     T, inl, rmse, method, uv = solved if solved is not None else _solve(query_feats, query_depth, intr, qi, Xw, conf)
-    t2 = time.perf_counter()
-    timings[method] = (t2 - t1) * 1e3
+    t2 = _add_ms(timings, method, t1)
     if T is None:
         return PoseEstimate(False, None, reason="no consistent pose (RANSAC found no inlier set)",
                             method=method, **base)
