@@ -114,7 +114,8 @@ class OnnxModel:
             opts.intra_op_num_threads = int(threads)
             opts.inter_op_num_threads = 1
         # onnxruntime's pool threads spin for work after each run; beside the NumPy stages that
-        # follow every network here they only take the core away (RELOC_ORT_SPIN=1 keeps them spinning).
+        # follow every network here they only take the core away: end to end at 2 threads 200.6 ms
+        # with spinning, 152.8 ms without (BENCHMARKS.md). RELOC_ORT_SPIN=1 keeps them spinning.
         if os.environ.get("RELOC_ORT_SPIN", "0") != "1":
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL

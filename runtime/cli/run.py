@@ -262,7 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: the map's; fp32 when a map is built from frames)")
     ap.add_argument("--engine", choices=["onnxruntime", "openvino"], default="onnxruntime",
                     help="what runs the ONNX models: onnxruntime (default) or OpenVINO's CPU runtime (needs the "
-                         "openvino extra; the same files in f32, faster on Intel CPUs, docs/bench_models.md)")
+                         "openvino extra; the same files in f32; 1.36x onnxruntime on XFeat on this project's Xeon, "
+                         "docs/bench_models.md)")
     ap.add_argument("--refine", choices=["none", "pnp", "icp", "pnp+icp"], default=None,
                     help="pose refinement after RANSAC (default: the pose stage's, PoseConfig.refine)")
     ap.add_argument("--diversity", default=",".join(f"{x:g}" for x in DIVERSITY), metavar="METRES,DEGREES|none",
