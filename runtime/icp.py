@@ -15,7 +15,6 @@ in ``KeyframeView.cache``.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np

@@ -375,7 +375,6 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
 
 
 def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: PoseConfig, base) -> PoseEstimate:
-    n = len(qi)
     uniq = int(len(np.unique(qi[inl])))
     ratio = uniq / max(len(np.unique(qi)), 1)
     if method == "kabsch":

@@ -6,7 +6,7 @@ import pytest
 
 from rgbd_reloc.runtime.features import Features
 from rgbd_reloc.runtime.frames import open_frames
-from rgbd_reloc.runtime.geometry import inv_se3, lift_keypoints, transform
+from rgbd_reloc.runtime.geometry import lift_keypoints, transform
 from rgbd_reloc.runtime.matching import distance_matrix, match_descriptors, match_mutual
 from rgbd_reloc.runtime.opencv_features import make_opencv_extractor, root_sift, stretch_contrast
 

@@ -15,7 +15,7 @@ import pytest
 torch = pytest.importorskip("torch")
 from torch import nn  # noqa: E402
 
-from rgbd_reloc.export.superpoint import SuperPoint, convert_state_dict, load_superpoint  # noqa: E402
+from rgbd_reloc.export.superpoint import convert_state_dict, load_superpoint  # noqa: E402
 
 
 class MagicLeapRef(nn.Module):

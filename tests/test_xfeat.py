@@ -3,7 +3,6 @@ onnxruntime parity on real frames through the runtime's preprocessing, the NumPy
 and a real kitchen pair whose relative pose RANSAC-Kabsch recovers from XFeat ONNX matches."""
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -16,7 +15,7 @@ torch = pytest.importorskip("torch")
 
 from rgbd_reloc.export.onnx_export import export_xfeat  # noqa: E402
 from rgbd_reloc.export.parity import dense_parity, reference_input  # noqa: E402
-from rgbd_reloc.export.xfeat import XFeat, XFeatDense, depth_to_space, load_xfeat, space_to_depth  # noqa: E402
+from rgbd_reloc.export.xfeat import XFeatDense, depth_to_space, load_xfeat, space_to_depth  # noqa: E402
 from rgbd_reloc.runtime import geometry as g  # noqa: E402
 from rgbd_reloc.runtime.frames import open_frames  # noqa: E402
 from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor, bilinear_sample, nms_peaks  # noqa: E402
