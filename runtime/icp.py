@@ -16,6 +16,7 @@ in ``KeyframeView.cache``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -182,15 +183,21 @@ class _Stack:
         self.targets = list(targets)
         self.R = np.stack([t.T_cw[:3, :3] for t in self.targets])           # (K, 3, 3) world -> keyframe
         self.t = np.stack([t.T_cw[:3, 3] for t in self.targets])            # (K, 3)
+        # the same as one (3K, 3) matrix, row i*K + k = row i of keyframe k's rotation, so that
+        # projecting N points into every keyframe is one matrix product
+        self._M = self.R.transpose(1, 0, 2).reshape(-1, 3)
+        self._Mt = self.t.T.reshape(-1, 1)
         col = lambda f: np.array([f(t.intr) for t in self.targets], np.float64)[:, None]  # noqa: E731
         self.fx, self.fy = col(lambda i: i.fx), col(lambda i: i.fy)
         self.cx, self.cy = col(lambda i: i.cx), col(lambda i: i.cy)
         self.w, self.h = col(lambda i: i.width), col(lambda i: i.height)
         sizes = [t.intr.width * t.intr.height for t in self.targets]
         self.off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)[:, None]
-        self.Pw = np.concatenate([t.Pw for t in self.targets])
-        self.Nw = np.concatenate([t.Nw for t in self.targets])
-        self.valid = np.concatenate([t.valid for t in self.targets])
+        # every target pixel's world point and normal in one (L, 6) table, NaN where the normal is
+        # invalid, so that association is one gather and a distance test (NaN compares False)
+        self.PN = np.concatenate([np.concatenate([t.Pw, t.Nw], 1) for t in self.targets])
+        self.PN[~np.concatenate([t.valid for t in self.targets])] = np.nan
+        self._wi = self.w.astype(np.int64)
         self.depth = np.concatenate([t.depth.reshape(-1) for t in self.targets])
 
     def __len__(self):
@@ -198,14 +205,26 @@ class _Stack:
 
     def project(self, Pw: np.ndarray):
         """Depth in each keyframe (K, N), whether the point falls inside its image, and the pixel index."""
-        pc = np.einsum("kij,nj->kni", self.R, Pw) + self.t[:, None, :]
-        z = pc[..., 2]
+        K = len(self.targets)
+        pc = self._M @ Pw.T                                                # (3K, N)
+        pc += self._Mt
+        x, y, z = pc[:K], pc[K:2 * K], pc[2 * K:]
         front = z > 1e-3
         zs = np.where(front, z, 1.0)
-        u = np.rint(self.fx * pc[..., 0] / zs + self.cx)
-        v = np.rint(self.fy * pc[..., 1] / zs + self.cy)
+        u = self.fx * x
+        u /= zs
+        u += self.cx
+        np.rint(u, out=u)
+        v = self.fy * y
+        v /= zs
+        v += self.cy
+        np.rint(v, out=v)
         inside = front & (u >= 0) & (v >= 0) & (u < self.w) & (v < self.h)
-        pix = np.where(inside, self.off + v.astype(np.int64) * self.w.astype(np.int64) + u.astype(np.int64), 0)
+        pix = v.astype(np.int64)
+        pix *= self._wi
+        pix += u.astype(np.int64)
+        pix += self.off
+        pix[~inside] = 0
         return z, inside, pix
 
 
@@ -213,16 +232,47 @@ def _stack(targets) -> _Stack:
     return targets if isinstance(targets, _Stack) else _Stack(targets)
 
 
+class DepthQuery:
+    """One query's depth against one set of candidates, prepared once for every ICP function that
+    meets them in a pose estimate (``refine_pose``, ``depth_evidence``, ``localize_depth``): the
+    candidates' stacked targets and the query's points per stride. Passing it as ``scene`` changes
+    no result, only the repeated work (``_Stack`` and ``query_points``)."""
+
+    def __init__(self, query_depth: np.ndarray | None, intrinsics: Intrinsics, candidates,
+                 conf: IcpConfig | None = None):
+        self.depth, self.intrinsics = query_depth, intrinsics
+        self.max_range = (conf or IcpConfig()).max_range
+        self.candidates = list(candidates)
+        self._points: dict[int, np.ndarray] = {}
+
+    @cached_property
+    def stack(self) -> _Stack | None:
+        """The candidates' targets stacked (None when no candidate has depth), built on first use."""
+        targets = [_target(c) for c in self.candidates if c.depth is not None and c.depth_intrinsics is not None]
+        return _Stack(targets) if targets else None
+
+    def points(self, stride: int) -> np.ndarray:
+        """``query_points`` of the query depth at this stride (computed once)."""
+        s = int(stride)
+        if s not in self._points:
+            self._points[s] = query_points(self.depth, self.intrinsics, s, self.max_range)
+        return self._points[s]
+
+
+def _scene(query_depth, intrinsics, candidates, conf, scene: DepthQuery | None) -> DepthQuery:
+    return scene if scene is not None else DepthQuery(query_depth, intrinsics, candidates, conf)
+
+
 def _associate(Pw: np.ndarray, st: _Stack, thr: float, proj=None):
     """Source indices, target points and normals of the projective associations closer than thr
     (a source point may associate in several keyframes)."""
     z, inside, pix = proj if proj is not None else st.project(Pw)
-    ok = inside & st.valid[pix]
-    k, i = np.nonzero(ok)
-    p = pix[k, i]
-    q = st.Pw[p]
-    close = np.einsum("ij,ij->i", Pw[i] - q, Pw[i] - q) < thr * thr
-    return i[close], q[close], st.Nw[p[close]]
+    i = np.nonzero(inside)[1]
+    qn = st.PN[pix[inside]]
+    d = Pw[i] - qn[:, :3]
+    close = np.einsum("ij,ij->i", d, d) < thr * thr       # False where the target normal is invalid
+    qn = qn[close]
+    return i[close], qn[:, :3], qn[:, 3:]
 
 
 def _free_space(st: _Stack, proj):
@@ -241,6 +291,17 @@ def depth_sigma(z: np.ndarray) -> np.ndarray:
     return 0.0012 + 0.0019 * (np.asarray(z) - 0.4) ** 2
 
 
+def _jacobian(d: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """(M, 6) point-to-plane Jacobian rows [d x n, n] (the cross product written out: np.cross
+    costs more than the rest of a Gauss-Newton step at these sizes)."""
+    J = np.empty((len(d), 6))
+    J[:, 0] = d[:, 1] * n[:, 2] - d[:, 2] * n[:, 1]
+    J[:, 1] = d[:, 2] * n[:, 0] - d[:, 0] * n[:, 2]
+    J[:, 2] = d[:, 0] * n[:, 1] - d[:, 1] * n[:, 0]
+    J[:, 3:] = n
+    return J
+
+
 def _gn_step(Pw: np.ndarray, assoc, huber: float, center: np.ndarray, zsrc: np.ndarray | None = None):
     """One Gauss-Newton step of the point-to-plane error; returns (delta 6-vector, H, residuals).
     With ``zsrc`` (the source points' ranges) each residual is weighted by (sigma(1 m) / sigma(z))^2."""
@@ -249,7 +310,7 @@ def _gn_step(Pw: np.ndarray, assoc, huber: float, center: np.ndarray, zsrc: np.n
         return None, None, np.zeros(0)
     p = Pw[idx]
     r = np.einsum("ij,ij->i", p - q, n)
-    J = np.concatenate([np.cross(p - center, n), n], axis=1)
+    J = _jacobian(p - center, n)
     a = np.abs(r)
     w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12))
     if zsrc is not None:
@@ -408,18 +469,18 @@ def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.G
 
 
 def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, conf: IcpConfig | None = None,
-                   extra_hypotheses=None) -> IcpResult:
-    """Depth-only pose of the query against the candidates' depth (module doc); gated."""
+                   extra_hypotheses=None, scene: DepthQuery | None = None) -> IcpResult:
+    """Depth-only pose of the query against the candidates' depth (module doc); gated. ``scene``:
+    the same query and candidates already prepared (``DepthQuery``)."""
     conf = conf or IcpConfig()
-    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
-    if not targets:
+    if _has_target(candidates) is None:
         return IcpResult(False, None, reason="no keyframe depth for ICP")
-    targets = _Stack(targets)
     if query_depth is None or not (np.asarray(query_depth) > 0).any():
         return IcpResult(False, None, reason="no valid query depth")
+    sc = _scene(query_depth, intrinsics, candidates, conf, scene)
+    targets = sc.stack
     rng = np.random.default_rng(conf.seed)
-    levels = [_subsample(query_points(query_depth, intrinsics, s, conf.max_range), conf.max_points, rng)
-              for s in conf.strides]
+    levels = [_subsample(sc.points(s), conf.max_points, rng) for s in conf.strides]
     if len(levels[-1]) < 50:
         return IcpResult(False, None, reason=f"too little valid query depth ({len(levels[-1])} points)")
     hyps = [t.T_wc.copy() for t in targets.targets] + [np.asarray(h, np.float64) for h in (extra_hypotheses or [])]
@@ -460,19 +521,25 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     return res
 
 
+def _has_target(candidates):
+    """Something not None when some candidate has depth for ICP, else None."""
+    return next((c for c in candidates if c.depth is not None and c.depth_intrinsics is not None), None)
+
+
 def _refine(query_depth, intrinsics, candidates, T_init, conf: IcpConfig, levels, step,
-            max_points: int | None = None) -> np.ndarray | None:
+            max_points: int | None = None, scene: DepthQuery | None = None) -> np.ndarray | None:
     """ICP over the given pyramid levels, ``step(src, targets, T, level) -> T`` per level; None
     without usable depth."""
-    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
-    if not targets or query_depth is None:
+    if query_depth is None:
         return None
-    targets = _Stack(targets)
+    sc = _scene(query_depth, intrinsics, candidates, conf, scene)
+    if sc.stack is None:
+        return None
+    targets = sc.stack
     rng = np.random.default_rng(conf.seed)
     T = np.asarray(T_init, np.float64)
     for i in levels:
-        src = _subsample(query_points(query_depth, intrinsics, conf.strides[i], conf.max_range),
-                         max_points or conf.max_points, rng)
+        src = _subsample(sc.points(conf.strides[i]), max_points or conf.max_points, rng)
         if len(src) < 50:
             return None
         T = step(src, targets, T, i)
@@ -485,7 +552,8 @@ def _last_levels(conf: IcpConfig) -> range:
 
 
 def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
-                conf: IcpConfig | None = None, all_levels: bool = False) -> np.ndarray | None:
+                conf: IcpConfig | None = None, all_levels: bool = False,
+                scene: DepthQuery | None = None) -> np.ndarray | None:
     """Point-to-plane ICP from a pose that is already close (e.g. from features): the last
     ``conf.refine_levels`` levels of ``conf``, or every level coarse-to-fine with ``all_levels``.
     None without usable depth."""
@@ -494,29 +562,31 @@ def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_i
     return _refine(query_depth, intrinsics, candidates, T_init, conf, levels,
                    lambda src, tg, T, i: align(src, tg, T, conf.thresholds[i], conf.iterations[i], conf.huber,
                                                conf.noise_weights, conf.tolerance),
-                   max_points=conf.refine_points)
+                   max_points=conf.refine_points, scene=scene)
 
 
 def refine_joint(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
-                 feat_cam: np.ndarray, feat_world: np.ndarray, conf: IcpConfig | None = None) -> np.ndarray | None:
+                 feat_cam: np.ndarray, feat_world: np.ndarray, conf: IcpConfig | None = None,
+                 scene: DepthQuery | None = None) -> np.ndarray | None:
     """``align_joint`` over the last ``conf.refine_levels`` levels; None without usable depth."""
     conf = conf or IcpConfig()
     return _refine(query_depth, intrinsics, candidates, T_init, conf, _last_levels(conf),
                    lambda src, tg, T, i: align_joint(src, tg, T, conf.thresholds[i], conf.iterations[i],
                                                      feat_cam, feat_world, conf.huber),
-                   max_points=conf.refine_points)
+                   max_points=conf.refine_points, scene=scene)
 
 
 def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T: np.ndarray,
-                   conf: IcpConfig | None = None) -> dict | None:
+                   conf: IcpConfig | None = None, scene: DepthQuery | None = None) -> dict | None:
     """How well the query depth fits the candidates' depth at pose T (``evaluate`` at the finest level)."""
     conf = conf or IcpConfig()
-    targets = [_target(c) for c in candidates if c.depth is not None and c.depth_intrinsics is not None]
-    if not targets or query_depth is None:
+    if query_depth is None:
         return None
-    targets = _Stack(targets)
+    sc = _scene(query_depth, intrinsics, candidates, conf, scene)
+    if sc.stack is None:
+        return None
     rng = np.random.default_rng(conf.seed)
-    src = _subsample(query_points(query_depth, intrinsics, conf.strides[-1], conf.max_range), conf.max_points, rng)
+    src = _subsample(sc.points(conf.strides[-1]), conf.max_points, rng)
     if len(src) < 50:
         return None
-    return evaluate(src, targets, T, conf.inlier_distance)
+    return evaluate(src, sc.stack, T, conf.inlier_distance)

@@ -34,7 +34,7 @@ import numpy as np
 from .camera import Intrinsics
 from .features import Features
 from .geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
-from .icp import IcpConfig, depth_evidence, localize_depth, refine_joint, refine_pose
+from .icp import DepthQuery, IcpConfig, depth_evidence, localize_depth, refine_joint, refine_pose
 from .matching import match_mutual
 
 
@@ -248,8 +248,11 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
         return PoseEstimate(False, None, reason="no candidate keyframes", timings=timings)
 
     est = None
+    # the query depth and the candidates' ICP targets, prepared once for refinement, depth check
+    # and depth-only ICP (lazily: nothing is built unless one of them runs)
+    scene = DepthQuery(query_depth, intrinsics, cands, conf.icp)
     if conf.method in ("auto", "features") and query_feats is not None and len(query_feats) > 0:
-        est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings)
+        est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings, scene)
         if est.ok:
             return est
     if conf.method in ("auto", "icp") and _icp_possible(query_depth, cands):
@@ -257,7 +260,7 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
         init = None
         if est is not None and est.T_attempt is not None and est.inliers >= conf.icp.min_feature_inliers_as_seed:
             init = [est.T_attempt]
-        r = localize_depth(query_depth, intrinsics, cands, conf.icp, extra_hypotheses=init)
+        r = localize_depth(query_depth, intrinsics, cands, conf.icp, extra_hypotheses=init, scene=scene)
         timings["icp"] = (time.perf_counter() - t0) * 1e3
         icp_est = PoseEstimate(
             r.ok, r.T_wc if r.ok else None, reason=r.reason, confidence=r.confidence,
@@ -324,7 +327,8 @@ def _add_ms(timings: dict, key: str, t0: float) -> float:
     return t
 
 
-def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings) -> PoseEstimate:
+def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings,
+                  scene: DepthQuery | None = None) -> PoseEstimate:
     t0 = time.perf_counter()
     solved = None
     if conf.early_inliers > 0 and len(cands) >= 2 and query_depth is not None:
@@ -356,9 +360,9 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if ("icp" in conf.refine or "joint" in conf.refine) and method == "kabsch" and _icp_possible(query_depth, cands):
         if "joint" in conf.refine:
             Pq_in, _ = lift_keypoints(uv[inl], query_depth, intr)
-            r = refine_joint(query_depth, intr, cands, T, Pq_in, Xw[inl], conf.icp)
+            r = refine_joint(query_depth, intr, cands, T, Pq_in, Xw[inl], conf.icp, scene=scene)
         else:
-            r = refine_pose(query_depth, intr, cands, T, conf.icp)
+            r = refine_pose(query_depth, intr, cands, T, conf.icp, scene=scene)
         if r is not None:
             shift = float(np.linalg.norm(r[:3, 3] - T[:3, 3]))
             turn = rotation_error_deg(r, T)
@@ -368,13 +372,14 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
                 refined["icp_refined"] = 1
     if conf.refine:
         timings["refine"] = (time.perf_counter() - t2) * 1e3
-    est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf, base)
+    est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf, base, scene)
     est.details.update(refined)
     est.details["early_exit"] = int(solved is not None)
     return est
 
 
-def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: PoseConfig, base) -> PoseEstimate:
+def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: PoseConfig, base,
+          scene: DepthQuery | None = None) -> PoseEstimate:
     uniq = int(len(np.unique(qi[inl])))
     ratio = uniq / max(len(np.unique(qi)), 1)
     if method == "kabsch":
@@ -390,7 +395,7 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: 
     dev = None
     if conf.depth_check and method == "kabsch" and _icp_possible(query_depth, cands):
         t0 = time.perf_counter()
-        dev = depth_evidence(query_depth, intr, cands, T, conf.icp)
+        dev = depth_evidence(query_depth, intr, cands, T, conf.icp, scene=scene)
         base["timings"]["depth_check"] = (time.perf_counter() - t0) * 1e3
         if dev is not None:
             details.update({"depth_fitness": dev["fitness"], "depth_violation": dev["violation"],
