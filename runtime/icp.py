@@ -115,15 +115,22 @@ def points_and_normals(depth: np.ndarray, intr: Intrinsics, max_jump_rel: float 
     ok = c > 0
     for x in nb:
         ok &= (x > 0) & (np.abs(x - c) <= max_jump_rel * c)
-    dx = P[1:-1, 2:] - P[1:-1, :-2]
-    dy = P[2:, 1:-1] - P[:-2, 1:-1]
-    n = np.cross(dx, dy)
-    nn = np.linalg.norm(n, axis=-1)
+    # normals in float32 (a direction to ~1e-7), by coordinate planes: half the memory traffic of
+    # the (h, w, 3) float64 version and no np.cross, 4x faster at 160x120
+    Q = P.astype(np.float32).transpose(2, 0, 1)     # (3, h, w)
+    dx = Q[:, 1:-1, 2:] - Q[:, 1:-1, :-2]
+    dy = Q[:, 2:, 1:-1] - Q[:, :-2, 1:-1]
+    n = np.empty_like(dx)                           # dx x dy
+    np.subtract(dx[1] * dy[2], dx[2] * dy[1], out=n[0])
+    np.subtract(dx[2] * dy[0], dx[0] * dy[2], out=n[1])
+    np.subtract(dx[0] * dy[1], dx[1] * dy[0], out=n[2])
+    nn = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
     ok &= nn > 1e-12
-    n = n / np.maximum(nn, 1e-12)[..., None]
-    flip = (n * P[1:-1, 1:-1]).sum(-1) > 0          # make normals face the camera
-    n[flip] *= -1
-    N[1:-1, 1:-1] = n
+    n /= np.maximum(nn, 1e-12)
+    c3 = Q[:, 1:-1, 1:-1]
+    flip = (n[0] * c3[0] + n[1] * c3[1] + n[2] * c3[2]) > 0      # make normals face the camera
+    n[:, flip] *= -1
+    N[1:-1, 1:-1] = n.transpose(1, 2, 0)
     valid[1:-1, 1:-1] = ok
     return P, N, valid
 
@@ -133,9 +140,7 @@ class _Target:
     T_cw: np.ndarray
     intr: Intrinsics
     depth: np.ndarray        # (h, w) metres
-    Pw: np.ndarray           # (h*w, 3) world points
-    Nw: np.ndarray           # (h*w, 3) world normals
-    valid: np.ndarray        # (h*w,) normal valid
+    PN: np.ndarray           # (h*w, 6) world point and normal of each pixel, NaN where the normal is invalid
     T_wc: np.ndarray
 
 
@@ -145,9 +150,9 @@ def _target(kf) -> _Target:
         return t
     P, N, valid = points_and_normals(kf.depth, kf.depth_intrinsics)
     T = np.asarray(kf.T_wc, np.float64)
-    h, w = valid.shape
-    t = _Target(inv_se3(T), kf.depth_intrinsics, np.asarray(kf.depth, np.float64),
-                transform(T, P.reshape(-1, 3)), N.reshape(-1, 3) @ T[:3, :3].T, valid.reshape(-1), T)
+    PN = np.concatenate([transform(T, P.reshape(-1, 3)), N.reshape(-1, 3) @ T[:3, :3].T], axis=1)
+    PN[~valid.reshape(-1)] = np.nan
+    t = _Target(inv_se3(T), kf.depth_intrinsics, np.asarray(kf.depth, np.float64), PN, T)
     if hasattr(kf, "cache"):
         kf.cache["icp_target"] = t
     return t
@@ -195,8 +200,7 @@ class _Stack:
         self.off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)[:, None]
         # every target pixel's world point and normal in one (L, 6) table, NaN where the normal is
         # invalid, so that association is one gather and a distance test (NaN compares False)
-        self.PN = np.concatenate([np.concatenate([t.Pw, t.Nw], 1) for t in self.targets])
-        self.PN[~np.concatenate([t.valid for t in self.targets])] = np.nan
+        self.PN = np.concatenate([t.PN for t in self.targets])
         self._wi = self.w.astype(np.int64)
         self.depth = np.concatenate([t.depth.reshape(-1) for t in self.targets])
 
@@ -250,6 +254,23 @@ class DepthQuery:
         """The candidates' targets stacked (None when no candidate has depth), built on first use."""
         targets = [_target(c) for c in self.candidates if c.depth is not None and c.depth_intrinsics is not None]
         return _Stack(targets) if targets else None
+
+    def subset(self, which) -> "DepthQuery":
+        """The same query against the candidates numbered in ``which`` (its points shared)."""
+        sub = DepthQuery.__new__(DepthQuery)
+        sub.depth, sub.intrinsics, sub.max_range = self.depth, self.intrinsics, self.max_range
+        sub.candidates = [self.candidates[int(i)] for i in which]
+        sub._points = self._points
+        return sub
+
+    def prepare(self, strides=()) -> "DepthQuery":
+        """Build the targets and the query's points at these strides now (e.g. while another
+        thread extracts features); returns self."""
+        _ = self.stack
+        if self.depth is not None:
+            for s in strides:
+                self.points(s)
+        return self
 
     def points(self, stride: int) -> np.ndarray:
         """``query_points`` of the query depth at this stride (computed once)."""

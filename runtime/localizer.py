@@ -12,12 +12,24 @@ read from the memory-mapped map when its keyframe is first retrieved and kept in
 so the resident memory does not grow with the map beyond its global descriptors (docs/bench_memory.md).
 A ``Localizer`` holds no global state; one lock makes ``localize`` safe to call from any thread
 (one call at a time).
+
+On a machine with two or more cores (``parallel``, the default there) the query's local features
+are extracted in a worker thread while the calling thread runs the global descriptors, retrieval,
+reads the retrieved keyframes' views and prepares their depth for the pose stage (``icp.DepthQuery``),
+and the worker then takes half of each descriptor matching; the networks' runtimes, OpenCV and
+NumPy's products release the GIL while they compute. Results are the same as
+sequential; the stage timings then overlap, and ``total`` is the wall time. NumPy's BLAS is held to
+one thread during ``localize`` then: its idle threads spin and took the second core from the
+worker (global-rgb 8.7 -> 17.3 ms beside XFeat, end to end slower than sequential).
 """
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -26,6 +38,7 @@ import numpy as np
 
 from .camera import Intrinsics
 from .mapfile import PRECISIONS, MapMismatchError, RelocMap, check_compatible, load_map
+from .icp import DepthQuery
 from .pose import KeyframeView, PoseConfig, estimate_pose
 from .retrieval import auto_alpha, query_stats, topk_diverse
 from .search_index import FusedIndex
@@ -144,6 +157,14 @@ def default_global() -> str:
 # --------------------------------------------------------------------------- the API
 
 
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def _count(x) -> int:
     """An inlier count given as a number or as a boolean mask / index array."""
     if x is None:
@@ -187,7 +208,7 @@ class Localizer:
     def __init__(self, rmap: RelocMap, extractor, global_rgb, global_depth, alpha=0.5, topk: int = 5,
                  pose_config: PoseConfig | None = None, search: str = "auto",
                  diversity: tuple[float, float] | None = DIVERSITY, view_cache: int = VIEW_CACHE,
-                 precision: str | None = None):
+                 precision: str | None = None, parallel: bool | None = None):
         if not (alpha == "auto" or (isinstance(alpha, (int, float)) and 0.0 <= float(alpha) <= 1.0)):
             raise ValueError(f"alpha must be 'auto' or a number in [0, 1], got {alpha!r}")
         if int(topk) < 1:
@@ -215,6 +236,12 @@ class Localizer:
         self.view_cache = max(int(view_cache), self.topk)
         self._views: OrderedDict[int, KeyframeView] = OrderedDict()
         self._lock = threading.Lock()
+        self.parallel = (usable_cores() >= 2) if parallel is None else bool(parallel)
+        self._worker: ThreadPoolExecutor | None = None
+        self._blas = None
+        if self.parallel:
+            from threadpoolctl import ThreadpoolController
+            self._blas = ThreadpoolController()
 
     def view(self, k: int) -> KeyframeView:
         """Keyframe k's ``KeyframeView``, read from the map on first use and kept in the LRU cache
@@ -238,7 +265,7 @@ class Localizer:
                  pose_config: PoseConfig | None = None, max_features: int | None = None,
                  search: str = "auto", diversity: tuple[float, float] | None = DIVERSITY,
                  precision: str | None = None, view_cache: int = VIEW_CACHE,
-                 engine: str = "onnxruntime") -> "Localizer":
+                 engine: str = "onnxruntime", parallel: bool | None = None) -> "Localizer":
         """Load a map and the models it was built with; refuse it if the installed models differ.
 
         ``features`` must name the backend the map was built with (None: take the map's).
@@ -248,6 +275,8 @@ class Localizer:
         the same files, f32 inference, so the same map serves both).
         ``diversity`` = (metres, degrees): retrieved keyframes closer than this to a better-ranked
         one are passed over (``retrieval.topk_diverse``); None keeps the plain top-k.
+        ``parallel``: local features in a worker thread beside retrieval (module doc); None: when
+        the process may use two or more cores.
         """
         rmap = load_map(map_path)
         h = rmap.header
@@ -264,7 +293,7 @@ class Localizer:
                          {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256},
                          precision=precision)
         return cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search,
-                   diversity=diversity, view_cache=view_cache, precision=precision)
+                   diversity=diversity, view_cache=view_cache, precision=precision, parallel=parallel)
 
     # ----------------------------------------------------------------- per frame
 
@@ -299,6 +328,25 @@ class Localizer:
             depth[depth < 0] = 0.0
         return color, depth
 
+    def _timed_features(self, color):
+        t = time.perf_counter()
+        feats = self.extractor(color)
+        return feats, (time.perf_counter() - t) * 1e3
+
+    def _submit(self, fn, *args):
+        """``fn(*args)`` started in the worker thread when ``parallel``, else None (run it inline)."""
+        if not self.parallel:
+            return None
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="reloc-worker")
+        return self._worker.submit(fn, *args)
+
+    def close(self) -> None:
+        """Stop the worker thread (a later ``localize`` starts it again)."""
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
+
     def query_alpha(self, stats: dict) -> float:
         return auto_alpha(stats, self.calibration) if self.alpha == "auto" else float(self.alpha)
 
@@ -329,21 +377,31 @@ class Localizer:
 
     def localize(self, color_bgr: np.ndarray, depth_m: np.ndarray | None, intrinsics: Intrinsics) -> LocalizationResult:
         """Pose of one RGB-D frame in the map's world frame, or ``ok=False`` with the reason."""
-        with self._lock:
+        with self._lock, (self._blas.limit(limits=1, user_api="blas") if self._blas else nullcontext()):
             t_all = time.perf_counter()
             color, depth = self._check_inputs(color_bgr, depth_m, intrinsics)
             color, depth, intr = self._fit_to_map(color, depth, intrinsics)
             if depth is not None and not (depth > 0).any():
                 depth = None
+            local = self._submit(self._timed_features, color)
             idx, dist, a, stats, tm = self.retrieve(color, depth)
-            t = time.perf_counter()
-            feats = self.extractor(color)
-            tm["local_features"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
             views = [self.view(i) for i in idx]
             tm["views"] = (time.perf_counter() - t) * 1e3
+            scene = None
+            if local is not None and depth is not None:
+                # while the worker extracts features: the candidates' ICP targets, the query's points
+                t = time.perf_counter()
+                scene = DepthQuery(depth, intr, views, self.pose_config.icp).prepare(self.pose_config.icp.strides)
+                tm["pose_prep"] = (time.perf_counter() - t) * 1e3
+            if local is None:
+                feats, tm["local_features"] = self._timed_features(color)
+            else:
+                t = time.perf_counter()
+                feats, tm["local_features"] = local.result()
+                tm["local_features_wait"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
-            est = estimate_pose(feats, depth, intr, views, self.pose_config)
+            est = estimate_pose(feats, depth, intr, views, self.pose_config, scene=scene, executor=self._worker)
             tm["pose"] = (time.perf_counter() - t) * 1e3
             for k, v in (getattr(est, "timings", None) or {}).items():
                 tm[f"pose.{k}"] = float(v)

@@ -29,14 +29,39 @@ def distance_matrix(dq: np.ndarray, dk: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(2.0 - 2.0 * sim, 0.0))
 
 
+_BLOCK = 256   # query rows per block of similarities: 2000 x 2000 x 64 in 7.4 ms against 9.1 ms whole
+
+
+def _best_two(dq: np.ndarray, dkT: np.ndarray):
+    """For unit rows dq (n, D) against dkT (D, m): each row's best column, best and second-best
+    similarity (-1 when m == 1), and each column's best similarity over these rows."""
+    n, m = len(dq), dkT.shape[1]
+    nn = np.empty(n, np.int64)
+    s1 = np.empty(n, np.float32)
+    s2 = np.full(n, -1.0, np.float32)
+    col = np.full(m, -np.inf, np.float32)
+    for a in range(0, n, _BLOCK):
+        S = dq[a:a + _BLOCK] @ dkT
+        r = np.arange(len(S))
+        j = S.argmax(axis=1)
+        nn[a:a + _BLOCK] = j
+        s1[a:a + _BLOCK] = S[r, j]
+        np.maximum(col, S.max(axis=0), out=col)
+        if m > 1:
+            S[r, j] = -np.inf
+            s2[a:a + _BLOCK] = S.max(axis=1)
+    return nn, s1, s2, col
+
+
 def match_descriptors(dq: np.ndarray, dk: np.ndarray, ratio: float = 0.9,
-                      max_distance: float | None = None) -> np.ndarray:
+                      max_distance: float | None = None, executor=None) -> np.ndarray:
     """(M, 2) index pairs (query, keyframe): mutual nearest neighbours passing the ratio test.
 
     A pair (i, j) is kept when j is i's nearest neighbour, i is j's nearest neighbour, and the
     distance to j is below ``ratio`` times the distance to i's second-nearest neighbour (with a
     single keyframe descriptor there is no second neighbour and the test passes). ``ratio >= 1``
-    turns the ratio test off; ``max_distance`` optionally bounds the distance itself.
+    turns the ratio test off; ``max_distance`` optionally bounds the distance itself. ``executor``
+    (a ``concurrent.futures`` executor with a free worker) takes half the float rows.
     """
     nq, nk = len(dq), len(dk)
     if nq == 0 or nk == 0:
@@ -60,16 +85,21 @@ def match_descriptors(dq: np.ndarray, dk: np.ndarray, ratio: float = 0.9,
     else:
         if dq.shape[1] != dk.shape[1]:
             raise ValueError(f"descriptor sizes differ: {dq.shape[1]} vs {dk.shape[1]}")
-        # Unit vectors: work on the similarity matrix (one product), distances only for two per row.
-        S = dq.astype(np.float32, copy=False) @ dk.astype(np.float32, copy=False).T
-        nn = np.argmax(S, axis=1)
-        s1 = S[rows, nn].copy()
-        mutual = s1 >= S.max(axis=0)[nn]
-        if nk > 1:
-            S[rows, nn] = -np.inf
-            s2 = S.max(axis=1)
+        # Unit vectors: work on the similarity matrix, distances only for two per row. The rows go
+        # in blocks (a block's similarities stay in cache), half of them in ``executor``'s thread
+        # when one is given: NumPy's product and reductions release the GIL.
+        dq = dq.astype(np.float32, copy=False)
+        dkT = np.ascontiguousarray(dk.astype(np.float32, copy=False).T)
+        if executor is not None and nq >= 2 * _BLOCK:
+            half = nq // 2
+            other = executor.submit(_best_two, dq[half:], dkT)
+            a = _best_two(dq[:half], dkT)
+            b = other.result()
+            nn, s1, s2 = (np.concatenate([x, y]) for x, y in zip(a[:3], b[:3]))
+            col = np.maximum(a[3], b[3])
         else:
-            s2 = np.full(nq, -1.0, np.float32)
+            nn, s1, s2, col = _best_two(dq, dkT)
+        mutual = s1 >= col[nn]
         d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
         d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0)) if nk > 1 else np.full(nq, np.inf)
     keep = mutual
@@ -82,6 +112,7 @@ def match_descriptors(dq: np.ndarray, dk: np.ndarray, ratio: float = 0.9,
 
 
 def match_mutual(fq: Features, fk: Features, ratio: float = 0.9,
-                 max_distance: float | None = None) -> np.ndarray:
+                 max_distance: float | None = None, executor=None) -> np.ndarray:
     """Mutual nearest-neighbour + ratio-test matches between two ``Features`` (see match_descriptors)."""
-    return match_descriptors(fq.descriptors, fk.descriptors, ratio=ratio, max_distance=max_distance)
+    return match_descriptors(fq.descriptors, fk.descriptors, ratio=ratio, max_distance=max_distance,
+                             executor=executor)

@@ -153,8 +153,11 @@ class OnnxModel:
         self.input_type = ("tensor(float16)" if model.inputs[0].get_element_type() == ov.Type.f16
                            else "tensor(float)")
         self.output_names = [o.get_any_name() for o in model.outputs]
+        # No CPU pinning: OpenVINO pins each compiled model's stream thread, and two models (local
+        # and global) run side by side in the Localizer then shared one core here: global-rgb took
+        # 14.5 ms beside xfeat pinned, against 3.9 ms unpinned (6.6 / 4.0 ms alone).
         self._ov_config = {"INFERENCE_PRECISION_HINT": str(precision_hint), "PERFORMANCE_HINT": "LATENCY",
-                           "NUM_STREAMS": 1}
+                           "NUM_STREAMS": 1, "ENABLE_CPU_PINNING": False}
         if self.threads:
             self._ov_config["INFERENCE_NUM_THREADS"] = self.threads
         self._ov_compiled: dict = {}          # input shapes -> (infer request, output ports)

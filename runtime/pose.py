@@ -85,6 +85,9 @@ class PoseConfig:
     pnp_iterations: int = 1000
     # refinement: "" | "pnp" | "icp" (depth only) | "joint" (depth and the feature inliers together)
     refine: str = "icp"
+    # the keyframes the depth refinement aligns to: "support" (those that supplied feature inliers;
+    # after an early exit the first alone) or "all" the candidates
+    refine_targets: str = "support"
     # gate (calibrated on map frames with scripts/pose_dev/calibrate_gate.py, docs/pose.md)
     min_correspondences: int = 8
     min_inliers: int = 12                # unique query keypoints among the inliers
@@ -124,9 +127,9 @@ class PoseEstimate:
 # --------------------------------------------------------------------------- correspondences
 
 
-def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig, which=None):
+def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig, which=None, executor=None):
     """Matches against each candidate (or those numbered in ``which``), pooled: (query index, world
-    point, candidate index) arrays."""
+    point, candidate index) arrays. ``executor``: a worker thread for half of each matching."""
     qi, Xw, ci = [], [], []
     ratio = conf.ratio_binary if query_feats.binary else conf.ratio
     for c, kf in enumerate(candidates):
@@ -134,7 +137,7 @@ def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig, wh
             continue
         if len(kf.features) == 0:
             continue
-        m = match_mutual(query_feats, kf.features, ratio=ratio)
+        m = match_mutual(query_feats, kf.features, ratio=ratio, executor=executor)
         if len(m) == 0:
             continue
         m = m[np.asarray(kf.valid, bool)[m[:, 1]]]
@@ -232,11 +235,18 @@ def _refine_pnp(T_wc, Xw, uv, intr: Intrinsics):
 
 
 def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, intrinsics: Intrinsics,
-                  candidates, conf: PoseConfig | None = None) -> PoseEstimate:
-    """The query camera's pose T_wc from its features/depth and the retrieved keyframes (see module doc)."""
+                  candidates, conf: PoseConfig | None = None, scene: DepthQuery | None = None,
+                  executor=None) -> PoseEstimate:
+    """The query camera's pose T_wc from its features/depth and the retrieved keyframes (see module doc).
+
+    ``scene``: the query depth against these candidates already prepared (``icp.DepthQuery``, e.g.
+    built while the features were extracted); it changes no result. ``executor``: a
+    ``concurrent.futures`` executor whose free worker takes half of each descriptor matching."""
     conf = conf or PoseConfig()
     if conf.method not in ("auto", "features", "icp"):
         raise ValueError(f"PoseConfig.method must be auto, features or icp, got {conf.method!r}")
+    if conf.refine_targets not in ("support", "all"):
+        raise ValueError(f"PoseConfig.refine_targets must be support or all, got {conf.refine_targets!r}")
     cands = list(candidates)[: max(conf.topk, 1)]
     timings: dict = {}
     if query_depth is not None:
@@ -250,9 +260,11 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
     est = None
     # the query depth and the candidates' ICP targets, prepared once for refinement, depth check
     # and depth-only ICP (lazily: nothing is built unless one of them runs)
-    scene = DepthQuery(query_depth, intrinsics, cands, conf.icp)
+    if scene is None or scene.depth is not query_depth or len(scene.candidates) != len(cands) \
+            or any(a is not b for a, b in zip(scene.candidates, cands)):
+        scene = DepthQuery(query_depth, intrinsics, cands, conf.icp)
     if conf.method in ("auto", "features") and query_feats is not None and len(query_feats) > 0:
-        est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings, scene)
+        est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings, scene, executor)
         if est.ok:
             return est
     if conf.method in ("auto", "icp") and _icp_possible(query_depth, cands):
@@ -328,21 +340,21 @@ def _add_ms(timings: dict, key: str, t0: float) -> float:
 
 
 def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings,
-                  scene: DepthQuery | None = None) -> PoseEstimate:
+                  scene: DepthQuery | None = None, executor=None) -> PoseEstimate:
     t0 = time.perf_counter()
     solved = None
     if conf.early_inliers > 0 and len(cands) >= 2 and query_depth is not None:
         # early exit: the first candidate alone; when it is not enough, its matches are kept and
         # pooled with the others'
-        qi, Xw, ci = pool_correspondences(query_feats, cands, conf, which={0})
+        qi, Xw, ci = pool_correspondences(query_feats, cands, conf, which={0}, executor=executor)
         t0 = _add_ms(timings, "match", t0)
         solved = _strong_alone(query_feats, query_depth, intr, qi, Xw, conf)
         t0 = _add_ms(timings, "kabsch", t0)
         if solved is None:
-            rest = pool_correspondences(query_feats, cands, conf, which=set(range(1, len(cands))))
+            rest = pool_correspondences(query_feats, cands, conf, which=set(range(1, len(cands))), executor=executor)
             qi, Xw, ci = (np.concatenate([a, b]) for a, b in zip((qi, Xw, ci), rest))
     else:
-        qi, Xw, ci = pool_correspondences(query_feats, cands, conf)
+        qi, Xw, ci = pool_correspondences(query_feats, cands, conf, executor=executor)
     t1 = _add_ms(timings, "match", t0)
     n = len(qi)
     base = dict(num_correspondences=n, timings=timings)
@@ -358,11 +370,14 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
     refined = {}
     if ("icp" in conf.refine or "joint" in conf.refine) and method == "kabsch" and _icp_possible(query_depth, cands):
+        which = range(len(cands)) if conf.refine_targets == "all" else np.unique(ci[inl])
+        rc = [cands[c] for c in which]
+        rs = scene.subset(which) if scene is not None else None
         if "joint" in conf.refine:
             Pq_in, _ = lift_keypoints(uv[inl], query_depth, intr)
-            r = refine_joint(query_depth, intr, cands, T, Pq_in, Xw[inl], conf.icp, scene=scene)
+            r = refine_joint(query_depth, intr, rc, T, Pq_in, Xw[inl], conf.icp, scene=rs)
         else:
-            r = refine_pose(query_depth, intr, cands, T, conf.icp, scene=scene)
+            r = refine_pose(query_depth, intr, rc, T, conf.icp, scene=rs)
         if r is not None:
             shift = float(np.linalg.norm(r[:3, 3] - T[:3, 3]))
             turn = rotation_error_deg(r, T)

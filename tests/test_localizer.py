@@ -116,3 +116,25 @@ def test_openvino_engine_gives_the_onnxruntime_poses(kitchen, localizer):
         assert a.retrieved == b.retrieved
         assert abs(a.inliers - b.inliers) <= max(3, 0.02 * a.inliers)
         assert translation_error(a.pose, b.pose) < 1e-3 and rotation_error_deg(a.pose, b.pose) < 0.05
+
+
+def test_parallel_stages_give_the_sequential_answers(kitchen):
+    """Features in the worker thread beside retrieval, half of each matching there too: the same
+    keyframes and poses as one thread doing everything in turn, on real kitchen queries."""
+    src, path = kitchen
+    seq = Localizer.from_map(path, alpha="auto", topk=3, parallel=False)
+    par = Localizer.from_map(path, alpha="auto", topk=3, parallel=True)
+    assert not seq.parallel and par.parallel
+    try:
+        for i in QUERY_IDX[:5]:
+            q = src[i]
+            a = seq.localize(q.color(), q.depth(), q.intrinsics)
+            b = par.localize(q.color(), q.depth(), q.intrinsics)
+            assert a.ok and b.ok, (a.reason, b.reason)
+            assert a.retrieved == b.retrieved and a.inliers == b.inliers
+            np.testing.assert_allclose(b.pose, a.pose, atol=1e-6)
+            assert "local_features_wait" in b.timings and "local_features_wait" not in a.timings
+        assert par._worker is not None
+    finally:
+        par.close()
+    assert par._worker is None

@@ -35,6 +35,28 @@ def test_mutual_matching_recovers_a_permutation():
     assert np.array_equal(perm[m[:, 1]], m[:, 0])
 
 
+def test_blocks_and_a_worker_thread_give_the_same_matches():
+    """The similarity rows go in blocks, half in a worker when one is given: the same pairs as one
+    whole matrix would give (checked against it computed here), for sizes around the block size."""
+    from concurrent.futures import ThreadPoolExecutor
+    rng = np.random.default_rng(3)
+    with ThreadPoolExecutor(1) as ex:
+        for nq, nk in ((2000, 1800), (600, 700), (255, 3), (513, 1)):
+            a, b = _unit(rng, nq, 64), _unit(rng, nk, 64)
+            k = min(nq, nk) // 2
+            b[:k] = a[:k] + 0.05 * rng.normal(size=(k, 64)).astype(np.float32)
+            b /= np.linalg.norm(b, axis=1, keepdims=True)
+            S = a @ b.T
+            nn = S.argmax(1)
+            mutual = S.argmax(0)[nn] == np.arange(nq)
+            d = np.sqrt(np.maximum(2 - 2 * np.sort(S, axis=1)[:, ::-1][:, :2], 0))
+            keep = mutual & ((d[:, 0] < 0.9 * d[:, 1]) if nk > 1 else True)
+            want = np.stack([np.flatnonzero(keep), nn[keep]], 1)
+            plain, threaded = match_descriptors(a, b, ratio=0.9), match_descriptors(a, b, ratio=0.9, executor=ex)
+            assert np.array_equal(plain, want) and np.array_equal(threaded, want), (nq, nk)
+            assert len(want) >= min(k, 1)
+
+
 def test_ratio_test_rejects_ambiguous_and_mutual_rejects_one_sided():
     rng = np.random.default_rng(1)
     a = _unit(rng, 50)

@@ -1,6 +1,8 @@
 """The pose stage on real kitchen frames with ground-truth poses: Kabsch, PnP fallback, the gate."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -170,3 +172,22 @@ def test_early_exit_falls_back_to_pooling_when_the_first_keyframe_is_weak(setup)
     assert tried.details["early_exit"] == 0
     assert tried.num_correspondences == full.num_correspondences
     assert np.allclose(tried.T_attempt, full.T_attempt)
+
+
+def test_refinement_aligns_to_the_supporting_keyframes(setup):
+    """After an early exit the depth refinement aligns to the first keyframe alone ("support"),
+    "all" to every candidate: both refine (the ICP moved the pose) and agree within 1 cm, each
+    within 5 cm / 3 deg of the ground truth; the depth check still sees every candidate."""
+    q = setup["query"]
+    conf = PoseConfig(early_inliers=30, early_ratio=0.2)
+    sup = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], conf)
+    every = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"],
+                          replace(conf, refine_targets="all"))
+    for est in (sup, every):
+        assert est.ok and est.details["early_exit"] == 1 and est.details.get("icp_refined") == 1, est.reason
+        te, re = _err(est.T_wc, q.pose)
+        assert te < 0.05 and re < 3.0
+        assert "depth_fitness" in est.details
+    assert translation_error(sup.T_wc, every.T_wc) < 0.01
+    with pytest.raises(ValueError, match="refine_targets"):
+        estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], replace(conf, refine_targets="one"))
