@@ -1,9 +1,11 @@
 """End-to-end latency of the Localizer per stage, one configuration per child process, side by side.
 
-Each configuration (feature backend, threads, alpha, top-k, model precision) runs in its own Python
-process so that its thread settings and its peak resident memory are its own; the parent runs them
-one after the other on the same queries and tabulates medians, p90s and ratios, the map's size on
-disk and load time (also per 1000 keyframes) and the peak RSS.
+Each configuration (feature backend, threads, engine, parallel stages, alpha, top-k, model precision)
+runs in its own Python process so that its thread settings and its peak resident memory are its own.
+The parent runs them in ``rounds``: in each round every configuration, one after the other, takes its
+share of the queries (every ``rounds``-th), so that a change of the machine's speed during the run
+falls on every configuration alike. It tabulates medians, p90s and ratios over all the rounds, the
+map's size on disk and load time (also per 1000 keyframes) and the peak RSS.
 
 ``memory_breakdown`` (``python -m rgbd_reloc.runtime.bench_latency memory QUERIES --map MAP``) says
 where the resident memory goes: the process's RSS after the imports, after the three ONNX sessions,
@@ -21,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-STAGE_ORDER = ("decode", "global_rgb", "global_depth", "retrieval", "local_features", "views", "pose", "total")
+STAGE_ORDER = ("decode", "global_rgb", "global_depth", "retrieval", "local_features", "views", "pose_prep",
+               "local_features_wait", "pose", "total")
 
 
 def rss_mib() -> dict:
@@ -64,8 +67,10 @@ def _percentiles(xs) -> dict:
 
 
 def run_one(queries: str, map_path: str, features: str | None, threads: int | None, alpha, topk: int,
-            limit: int, warmup: int = 3, precision: str | None = None, engine: str = "onnxruntime") -> dict:
-    """Measure one configuration in this process (called in the child)."""
+            limit: int, warmup: int = 3, precision: str | None = None, engine: str = "onnxruntime",
+            parallel: bool | None = None, part: int = 0, parts: int = 1) -> dict:
+    """Measure one configuration in this process (called in the child), on share ``part`` of
+    ``parts`` of the ``limit`` queries; ``stages_raw`` keeps every query's stage times."""
     import cv2
 
     from .frames import open_frames
@@ -80,19 +85,21 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     t = time.perf_counter()
     kw = {} if precision is None else {"precision": precision}
     loc = Localizer.from_map(map_path, features=features, alpha=alpha, topk=topk, threads=threads, engine=engine,
-                             **kw)
+                             parallel=parallel, **kw)
     load_ms = (time.perf_counter() - t) * 1e3
     rss_loaded = rss_mib()
     src = open_frames(queries)
     frames = [src[i] for i in np.linspace(0, len(src) - 1, min(limit, len(src))).round().astype(int)]
+    frames = frames[int(part)::max(int(parts), 1)]
     stages: dict[str, list] = {}
     ok = 0
-    for n, fr in enumerate(frames[:warmup] + frames):
+    warm = frames[:warmup]
+    for n, fr in enumerate(warm + frames):
         t = time.perf_counter()
         color, depth = fr.color(), fr.depth()
         decode = (time.perf_counter() - t) * 1e3
         res = loc.localize(color, depth, src.intrinsics)
-        if n < warmup:
+        if n < len(warm):
             continue
         ok += bool(res.ok)
         tm = dict(res.timings)
@@ -104,8 +111,9 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     K = len(loc.map)
     size = map_disk_bytes(map_path)
     rss_end = rss_mib()
+    loc.close()
     return {"features": loc.extractor.name, "threads": threads, "alpha": alpha, "topk": topk,
-            "precision": loc.map.header.get("precision", "fp32"), "engine": engine,
+            "precision": loc.map.header.get("precision", "fp32"), "engine": engine, "parallel": loc.parallel,
             "queries": len(frames), "localized": ok, "map_keyframes": K,
             "map_load_ms": round(map_load_ms, 1), "localizer_load_ms": round(load_ms, 1),
             "map_load_ms_per_1000_keyframes": round(map_load_ms * 1000.0 / max(K, 1), 1),
@@ -113,7 +121,8 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
             "queries_per_s": round(1000.0 / float(total.mean()), 2),
             "rss_mib": {"start": rss_start, "localizer_loaded": rss_loaded, "end": rss_end},
             "peak_rss_mib": rss_end["peak"],  # VmHWM: ru_maxrss would carry the parent's peak over fork+exec
-            "stages_ms": {k: _percentiles(v) for k, v in stages.items()}}
+            "stages_ms": {k: _percentiles(v) for k, v in stages.items()},
+            "stages_raw": {k: [round(float(x), 3) for x in v] for k, v in stages.items()}}
 
 
 def memory_breakdown(queries: str, map_path: str, precision: str | None = None, limit: int = 20,
@@ -189,29 +198,54 @@ def breakdown_table(b: dict) -> str:
     return "\n".join(out)
 
 
-def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, log=print) -> list[dict]:
-    """Run each configuration in a child process; ``map_for[(features, precision)]`` (or
-    ``map_for[features]``) is the map folder to use."""
-    rows = []
-    for c in configs:
-        key = (c["features"], c.get("precision") or "fp32")
-        mp = map_for[key] if key in map_for else map_for[c["features"]]
-        spec = {"queries": str(queries), "map_path": str(mp), "features": c["features"],
-                "threads": c.get("threads"), "alpha": c.get("alpha", 0.5), "topk": c.get("topk", 5),
-                "limit": limit, "precision": c.get("precision"), "engine": c.get("engine", "onnxruntime")}
-        env = dict(os.environ)
-        if c.get("threads"):
-            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-                env[var] = str(c["threads"])
-        log(f"latency: {c} ...")
-        r = subprocess.run([sys.executable, "-m", "rgbd_reloc.runtime.bench_latency", json.dumps(spec)],
-                           capture_output=True, text=True, env=env)
-        if r.returncode != 0:
-            raise RuntimeError(f"latency run {c} failed:\n{r.stderr[-3000:]}")
-        row = json.loads(r.stdout.strip().splitlines()[-1])
-        rows.append(row)
+def _merge_rounds(parts: list[dict]) -> dict:
+    """One configuration's rounds as one row: stage times pooled, counts summed, the worst peak."""
+    row = dict(parts[0])
+    raw: dict[str, list] = {}
+    for p in parts:
+        for k, v in p["stages_raw"].items():
+            raw.setdefault(k, []).extend(v)
+    row["stages_raw"] = raw
+    row["stages_ms"] = {k: _percentiles(v) for k, v in raw.items()}
+    row["queries"] = sum(p["queries"] for p in parts)
+    row["localized"] = sum(p["localized"] for p in parts)
+    row["rounds"] = len(parts)
+    row["peak_rss_mib"] = max(p["peak_rss_mib"] for p in parts)
+    for k in ("map_load_ms", "localizer_load_ms", "map_load_ms_per_1000_keyframes"):
+        row[k] = round(float(np.median([p[k] for p in parts])), 1)
+    row["queries_per_s"] = round(1000.0 / float(np.mean(raw["total"])), 2)
+    return row
+
+
+def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, log=print,
+                rounds: int = 1) -> list[dict]:
+    """Run each configuration in child processes, ``rounds`` times interleaved (module doc);
+    ``map_for[(features, precision)]`` (or ``map_for[features]``) is the map folder to use."""
+    rounds = max(int(rounds), 1)
+    parts: list[list[dict]] = [[] for _ in configs]
+    for rnd in range(rounds):
+        for i, c in enumerate(configs):
+            key = (c["features"], c.get("precision") or "fp32")
+            mp = map_for[key] if key in map_for else map_for[c["features"]]
+            spec = {"queries": str(queries), "map_path": str(mp), "features": c["features"],
+                    "threads": c.get("threads"), "alpha": c.get("alpha", 0.5), "topk": c.get("topk", 5),
+                    "limit": limit, "precision": c.get("precision"), "engine": c.get("engine", "onnxruntime"),
+                    "parallel": c.get("parallel"), "part": rnd, "parts": rounds}
+            env = dict(os.environ)
+            if c.get("threads"):
+                for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+                    env[var] = str(c["threads"])
+            log(f"latency{f' round {rnd + 1}/{rounds}' if rounds > 1 else ''}: {c} ...")
+            r = subprocess.run([sys.executable, "-m", "rgbd_reloc.runtime.bench_latency", json.dumps(spec)],
+                               capture_output=True, text=True, env=env)
+            if r.returncode != 0:
+                raise RuntimeError(f"latency run {c} failed:\n{r.stderr[-3000:]}")
+            parts[i].append(json.loads(r.stdout.strip().splitlines()[-1]))
+    rows = [_merge_rounds(p) for p in parts]
+    for row in rows:
         st = row["stages_ms"]
-        log(f"  total median {st['total']['median']} ms, p90 {st['total']['p90']} ms, "
+        log(f"  {row['features']} {row['engine']} {row['precision']} threads={row['threads'] or 'all'} "
+            f"parallel={row['parallel']}: total median {st['total']['median']} ms, p90 {st['total']['p90']} ms, "
             f"{row['localized']}/{row['queries']} localized, peak RSS {row['peak_rss_mib']} MiB, "
             f"map {row['map_keyframes']} keyframes, {row['map_mb_per_1000_keyframes']} MB and "
             f"{row['map_load_ms_per_1000_keyframes']} ms to open per 1000 keyframes")
@@ -221,13 +255,14 @@ def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, l
 def stage_table(rows: list[dict]) -> str:
     """Markdown: one row per configuration, median (p90) ms per stage, and the ratio to the first."""
     stages = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in rows)]
-    head = (["features", "engine", "precision", "threads"] + stages
+    head = (["features", "engine", "precision", "threads", "parallel"] + stages
             + ["q/s", "x first", "peak RSS MiB", "keyframes", "map MB /1k kf", "map load ms /1k kf", "localized"])
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = rows[0]["stages_ms"]["total"]["median"] if rows else 1.0
     for r in rows:
         st = r["stages_ms"]
-        cells = [r["features"], r.get("engine", "onnxruntime"), r.get("precision", "fp32"), str(r["threads"] or "all")]
+        cells = [r["features"], r.get("engine", "onnxruntime"), r.get("precision", "fp32"), str(r["threads"] or "all"),
+                 "yes" if r.get("parallel") else "no"]
         cells += [f"{st[s]['median']} ({st[s]['p90']})" if s in st else "" for s in stages]
         cells += [str(r["queries_per_s"]), f"{st['total']['median'] / base:.2f}", str(r["peak_rss_mib"]),
                   str(r.get("map_keyframes", "")), str(r.get("map_mb_per_1000_keyframes", "")),

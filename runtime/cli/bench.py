@@ -61,17 +61,19 @@ def cmd_latency(a) -> int:
     # one map per (features, precision): a frame directory is built and cached once per pair
     map_for = {(f, p): resolve_map(a.map, f, a.global_desc, Path(a.cache or default_cache_dir()), log=log,
                                    precision=p) for f in feats for p in precisions}
-    configs = [{"features": f, "threads": t, "alpha": a.alpha, "topk": a.topk, "engine": e, "precision": p}
-               for f in feats for p in precisions for e in engines for t in threads]
-    rows = run_configs(a.queries, map_for, configs, limit=a.limit, log=log)
+    parallel = [{"auto": None, "1": True, "on": True, "0": False, "off": False}[v] for v in a.parallel.split(",")]
+    configs = [{"features": f, "threads": t, "alpha": a.alpha, "topk": a.topk, "engine": e, "precision": p,
+                "parallel": par}
+               for f in feats for p in precisions for e in engines for t in threads for par in parallel]
+    rows = run_configs(a.queries, map_for, configs, limit=a.limit, log=log, rounds=a.rounds)
     print(stage_table(rows))
     if a.json:
         Path(a.json).write_text(json.dumps({"latency": rows}, indent=1) + "\n")
     if a.plot:
         from ..bench_plot import bar_chart
         groups = {f"{r['features']} {r.get('engine', 'onnxruntime')} {r.get('precision', 'fp32')} "
-                  f"t={r['threads'] or 'all'}": {k: v["median"] for k, v in r["stages_ms"].items()
-                                                                 if k not in ("total",) and "." not in k}
+                  f"t={r['threads'] or 'all'}{' par' if r.get('parallel') else ''}":
+                  {k: v["median"] for k, v in r["stages_ms"].items() if k not in ("total",) and "." not in k}
                   for r in rows}
         bar_chart(groups, a.plot, "Median latency per stage (ms)", "ms")
     return 0
@@ -129,6 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", default=0.5, type=lambda s: s if s == "auto" else float(s))
     p.add_argument("--topk", type=int, default=5)
     p.add_argument("--limit", type=int, default=100, help="queries measured (spread over the folder)")
+    p.add_argument("--parallel", default="auto",
+                   help="parallel stages, comma-separated: auto (two or more cores), on, off (Localizer(parallel=))")
+    p.add_argument("--rounds", type=int, default=3,
+                   help="interleaved rounds: each configuration takes every ROUNDS-th query in each round, so that "
+                        "a change of machine speed during the run hits every configuration alike (default 3)")
     p.add_argument("--global-desc", default=None, help="global descriptor kind for maps built here")
     p.add_argument("--cache", default=None, help="map cache folder (default as reloc-run)")
     p.add_argument("--json", default=None)
