@@ -96,31 +96,28 @@ def downsample_depth(depth: np.ndarray, intr: Intrinsics, factor: int = 4,
     return small, Intrinsics(ws, hs, intr.fx / f, intr.fy / f, (intr.cx + 0.5) / f - 0.5, (intr.cy + 0.5) / f - 0.5)
 
 
-def points_and_normals(depth: np.ndarray, intr: Intrinsics, max_jump_rel: float = 0.05):
-    """Camera-frame points (h,w,3), unit normals facing the camera (h,w,3), validity (h,w).
-
-    Normals from central differences; a pixel is valid when it and its four neighbours have depth
-    that agrees within ``max_jump_rel``."""
-    d = np.asarray(depth, np.float64)
+def _planes(depth: np.ndarray, intr: Intrinsics, max_jump_rel: float = 0.05):
+    """``points_and_normals`` by coordinate planes in float32: points (3, h, w), normals (3, h, w),
+    validity (h, w). Float32 is a direction to ~1e-7 and a point to ~0.5 um at 5 m; by planes there
+    is half the memory traffic of the (h, w, 3) float64 layout and no np.cross."""
+    d = np.asarray(depth, np.float32)
     h, w = d.shape
-    u = np.arange(w)[None, :]
-    v = np.arange(h)[:, None]
-    P = np.stack([(u - intr.cx) * d / intr.fx, (v - intr.cy) * d / intr.fy, d], axis=-1)
+    Q = np.empty((3, h, w), np.float32)
+    np.multiply(((np.arange(w, dtype=np.float64) - intr.cx) / intr.fx).astype(np.float32)[None, :], d, out=Q[0])
+    np.multiply(((np.arange(h, dtype=np.float64) - intr.cy) / intr.fy).astype(np.float32)[:, None], d, out=Q[1])
+    Q[2] = d
     valid = np.zeros((h, w), bool)
-    N = np.zeros((h, w, 3))
+    N = np.zeros((3, h, w), np.float32)
     if h < 3 or w < 3:
-        return P, N, valid
+        return Q, N, valid
     c = d[1:-1, 1:-1]
-    nb = [d[1:-1, 2:], d[1:-1, :-2], d[2:, 1:-1], d[:-2, 1:-1]]
+    tol = max_jump_rel * c
     ok = c > 0
-    for x in nb:
-        ok &= (x > 0) & (np.abs(x - c) <= max_jump_rel * c)
-    # normals in float32 (a direction to ~1e-7), by coordinate planes: half the memory traffic of
-    # the (h, w, 3) float64 version and no np.cross, 4x faster at 160x120
-    Q = P.astype(np.float32).transpose(2, 0, 1)     # (3, h, w)
+    for x in (d[1:-1, 2:], d[1:-1, :-2], d[2:, 1:-1], d[:-2, 1:-1]):
+        ok &= (x > 0) & (np.abs(x - c) <= tol)
     dx = Q[:, 1:-1, 2:] - Q[:, 1:-1, :-2]
     dy = Q[:, 2:, 1:-1] - Q[:, :-2, 1:-1]
-    n = np.empty_like(dx)                           # dx x dy
+    n = N[:, 1:-1, 1:-1]                            # dx x dy, written into N
     np.subtract(dx[1] * dy[2], dx[2] * dy[1], out=n[0])
     np.subtract(dx[2] * dy[0], dx[0] * dy[2], out=n[1])
     np.subtract(dx[0] * dy[1], dx[1] * dy[0], out=n[2])
@@ -130,9 +127,17 @@ def points_and_normals(depth: np.ndarray, intr: Intrinsics, max_jump_rel: float 
     c3 = Q[:, 1:-1, 1:-1]
     flip = (n[0] * c3[0] + n[1] * c3[1] + n[2] * c3[2]) > 0      # make normals face the camera
     n[:, flip] *= -1
-    N[1:-1, 1:-1] = n.transpose(1, 2, 0)
     valid[1:-1, 1:-1] = ok
-    return P, N, valid
+    return Q, N, valid
+
+
+def points_and_normals(depth: np.ndarray, intr: Intrinsics, max_jump_rel: float = 0.05):
+    """Camera-frame points (h,w,3), unit normals facing the camera (h,w,3), validity (h,w).
+
+    Normals from central differences; a pixel is valid when it and its four neighbours have depth
+    that agrees within ``max_jump_rel``."""
+    Q, N, valid = _planes(depth, intr, max_jump_rel)
+    return (np.moveaxis(Q, 0, -1).astype(np.float64), np.moveaxis(N, 0, -1).astype(np.float64), valid)
 
 
 @dataclass
@@ -140,7 +145,7 @@ class _Target:
     T_cw: np.ndarray
     intr: Intrinsics
     depth: np.ndarray        # (h, w) metres
-    PN: np.ndarray           # (h*w, 6) world point and normal of each pixel, NaN where the normal is invalid
+    PN: np.ndarray           # (h*w, 6) float32 world point and normal of each pixel, NaN where the normal is invalid
     T_wc: np.ndarray
 
 
@@ -148,9 +153,14 @@ def _target(kf) -> _Target:
     t = kf.cache.get("icp_target") if hasattr(kf, "cache") else None
     if t is not None:
         return t
-    P, N, valid = points_and_normals(kf.depth, kf.depth_intrinsics)
+    Q, N, valid = _planes(kf.depth, kf.depth_intrinsics)
     T = np.asarray(kf.T_wc, np.float64)
-    PN = np.concatenate([transform(T, P.reshape(-1, 3)), N.reshape(-1, 3) @ T[:3, :3].T], axis=1)
+    R = T[:3, :3].astype(np.float32)
+    PN = np.empty((6, valid.size), np.float32)       # world points and normals, by rows
+    np.matmul(R, Q.reshape(3, -1), out=PN[:3])
+    PN[:3] += T[:3, 3].astype(np.float32)[:, None]
+    np.matmul(R, N.reshape(3, -1), out=PN[3:])
+    PN = PN.T.copy()
     PN[~valid.reshape(-1)] = np.nan
     t = _Target(inv_se3(T), kf.depth_intrinsics, np.asarray(kf.depth, np.float64), PN, T)
     if hasattr(kf, "cache"):
