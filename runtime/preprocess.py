@@ -87,25 +87,31 @@ def prepare_color(image_bgr: np.ndarray, meta: dict) -> tuple[np.ndarray, Resize
     channels = inp.get("channels", "rgb")
     h0, w0 = img.shape[:2]
     hn, wn = network_size(h0, w0, meta["size_rule"])
-    if channels == "gray":
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)[:, :, None] if img.shape[2] == 3 else img
-    elif channels in ("rgb", "bgr"):
-        if img.shape[2] == 1:
-            img = np.repeat(img, 3, axis=2)
-        elif channels == "rgb":
-            img = img[:, :, ::-1]
-    else:
+    if channels not in ("gray", "rgb", "bgr"):
         raise PreprocessError(f"model input channels {channels!r} is not a colour layout")
+    if channels == "gray" and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    # resize (per channel, so the channel order does not matter), then one plane per channel:
+    # splitting planes costs a tenth of flipping and transposing the interleaved image
     img = _resize(np.ascontiguousarray(img), hn, wn)
     if img.ndim == 2:
         img = img[:, :, None]
-    x = _normalize_chw(np.ascontiguousarray(img.transpose(2, 0, 1)), meta.get("normalize", {}))
+    if channels == "gray":
+        planes = [img[:, :, 0]]
+    elif img.shape[2] == 1:
+        planes = [img[:, :, 0]] * 3
+    else:
+        planes = list(cv2.split(img))             # B, G, R
+        if channels == "rgb":
+            planes.reverse()
+    x = _normalize_chw(planes, meta.get("normalize", {}))
     return x[None], Resize(w0, h0, wn, hn)
 
 
-def _normalize_chw(img: np.ndarray, norm: dict) -> np.ndarray:
-    """(C, H, W) -> float32 (x * scale - mean) / std per channel, in one pass per channel."""
-    c = img.shape[0]
+def _normalize_chw(img, norm: dict) -> np.ndarray:
+    """(C, H, W) (or a list of C planes) -> float32 (x * scale - mean) / std per channel, in one
+    pass per channel."""
+    c = len(img)
     scale = float(norm.get("scale", 1.0))
     mean = np.asarray(norm.get("mean", [0.0] * c), np.float64).reshape(-1)
     std = np.asarray(norm.get("std", [1.0] * c), np.float64).reshape(-1)
@@ -113,7 +119,7 @@ def _normalize_chw(img: np.ndarray, norm: dict) -> np.ndarray:
         mean, std = np.repeat(mean, c), np.repeat(std, c)
     if mean.size != c or std.size != c:
         raise PreprocessError(f"normalisation {norm!r} does not fit {c} channels")
-    out = np.empty(img.shape, np.float32)
+    out = np.empty((c,) + tuple(np.shape(img[0])), np.float32)
     for i in range(c):
         a, b = scale / std[i], -mean[i] / std[i]
         np.multiply(img[i], np.float32(a), out=out[i], casting="unsafe")
