@@ -96,7 +96,7 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     warm = frames[:warmup]
     for n, fr in enumerate(warm + frames):
         t = time.perf_counter()
-        color, depth = fr.color(), fr.depth()
+        color, depth = fr.rgbd()
         decode = (time.perf_counter() - t) * 1e3
         res = loc.localize(color, depth, src.intrinsics)
         if n < len(warm):

@@ -183,3 +183,13 @@ def test_with_indices_selects_frames_by_index_in_the_given_order(kitchen_dir):
     np.testing.assert_array_equal(sub[1].depth(), src[0].depth())
     with pytest.raises(IndexError, match="no frames with index"):
         src.with_indices([0, 5000])
+
+
+def test_rgbd_decodes_both_images_as_color_and_depth_do(kitchen_dir, tum_dir):
+    """Frame.rgbd decodes colour in a worker beside the depth: the same arrays as color()/depth(),
+    for 7-Scenes (65535 invalid) and TUM (depth/5000)."""
+    for root in (kitchen_dir, tum_dir):
+        fr = open_frames(root)[3]
+        color, depth = fr.rgbd()
+        assert np.array_equal(color, fr.color()) and np.array_equal(depth, fr.depth())
+        assert depth.dtype == np.float32 and (depth >= 0).all() and (depth == 0).any()

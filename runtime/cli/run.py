@@ -175,7 +175,7 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
         for fr in progress(todo, desc="localize", total=len(todo)):
             rec = {"name": fr.name, "index": fr.index, "timestamp": fr.timestamp}
             try:
-                color, depth = fr.color(), fr.depth() if fr.depth_path is not None else None
+                color, depth = fr.rgbd()
                 r = loc.localize(color, depth, fr.intrinsics)
                 rec.update(r.to_dict())
                 if viz is not None and r.retrieved:
