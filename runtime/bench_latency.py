@@ -67,7 +67,7 @@ def _percentiles(xs) -> dict:
 
 
 def run_one(queries: str, map_path: str, features: str | None, threads: int | None, alpha, topk: int,
-            limit: int, warmup: int = 3, precision: str | None = None, engine: str = "onnxruntime",
+            limit: int, warmup: int = 3, precision: str | None = None, engine: str = "auto",
             parallel: bool | None = None, part: int = 0, parts: int = 1) -> dict:
     """Measure one configuration in this process (called in the child), on share ``part`` of
     ``parts`` of the ``limit`` queries; ``stages_raw`` keeps every query's stage times."""
@@ -113,7 +113,7 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     rss_end = rss_mib()
     loc.close()
     return {"features": loc.extractor.name, "threads": threads, "alpha": alpha, "topk": topk,
-            "precision": loc.map.header.get("precision", "fp32"), "engine": engine, "parallel": loc.parallel,
+            "precision": loc.map.header.get("precision", "fp32"), "engine": loc.engine, "parallel": loc.parallel,
             "queries": len(frames), "localized": ok, "map_keyframes": K,
             "map_load_ms": round(map_load_ms, 1), "localizer_load_ms": round(load_ms, 1),
             "map_load_ms_per_1000_keyframes": round(map_load_ms * 1000.0 / max(K, 1), 1),
@@ -229,7 +229,7 @@ def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, l
             mp = map_for[key] if key in map_for else map_for[c["features"]]
             spec = {"queries": str(queries), "map_path": str(mp), "features": c["features"],
                     "threads": c.get("threads"), "alpha": c.get("alpha", 0.5), "topk": c.get("topk", 5),
-                    "limit": limit, "precision": c.get("precision"), "engine": c.get("engine", "onnxruntime"),
+                    "limit": limit, "precision": c.get("precision"), "engine": c.get("engine", "auto"),
                     "parallel": c.get("parallel"), "part": rnd, "parts": rounds}
             env = dict(os.environ)
             if c.get("threads"):

@@ -38,6 +38,7 @@ import numpy as np
 
 from .camera import Intrinsics
 from .mapfile import PRECISIONS, MapMismatchError, RelocMap, check_compatible, load_map
+from .onnx_model import resolve_engine
 from .icp import DepthQuery
 from .pose import KeyframeView, PoseConfig, estimate_pose
 from .retrieval import auto_alpha, query_stats, topk_diverse
@@ -80,11 +81,12 @@ def default_features() -> str:
 
 
 def make_local_extractor(name: str, max_features: int = 2000, threads: int | None = None,
-                         precision: str = "fp32", engine: str = "onnxruntime"):
+                         precision: str = "fp32", engine: str = "auto"):
     """A ``LocalExtractor`` by backend name; each carries ``.name`` and ``.sha256`` (None for OpenCV).
 
     ``precision`` picks the shipped ONNX variant of a learned backend (models/<stem>.<precision>.onnx);
-    ``engine`` runs it: ``onnxruntime`` (default) or ``openvino`` (the optional ``openvino`` extra).
+    ``engine`` runs it: ``auto`` (default: OpenVINO when installed, else onnxruntime),
+    ``onnxruntime`` or ``openvino`` (the optional ``openvino`` extra; ``onnx_model.resolve_engine``).
     The OpenCV backends have no model and ignore both.
     """
     name = name.lower()
@@ -117,7 +119,7 @@ def make_local_extractor(name: str, max_features: int = 2000, threads: int | Non
 
 
 def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None, precision: str = "fp32",
-                            engine: str = "onnxruntime"):
+                            engine: str = "auto"):
     """The (rgb, depth) global descriptor pair: ``thumbnail`` (classical), ``netvlad`` (ONNX models/,
     the ``precision`` variant: fp32, fp16 or int8, run by ``engine``; ``thumbnail`` ignores both), or
     ``hybrid``: the NetVLAD RGB branch with the classical depth thumbnail (BENCHMARKS.md)."""
@@ -238,6 +240,8 @@ class Localizer:
         self._lock = threading.Lock()
         self.parallel = (usable_cores() >= 2) if parallel is None else bool(parallel)
         self._worker: ThreadPoolExecutor | None = None
+        # what runs the ONNX models (from_map sets it; a Localizer built by hand: the extractor's)
+        self.engine = getattr(getattr(extractor, "model", None), "backend", None)
         self._blas = None
         if self.parallel:
             from threadpoolctl import ThreadpoolController
@@ -265,14 +269,15 @@ class Localizer:
                  pose_config: PoseConfig | None = None, max_features: int | None = None,
                  search: str = "auto", diversity: tuple[float, float] | None = DIVERSITY,
                  precision: str | None = None, view_cache: int = VIEW_CACHE,
-                 engine: str = "onnxruntime", parallel: bool | None = None) -> "Localizer":
+                 engine: str = "auto", parallel: bool | None = None) -> "Localizer":
         """Load a map and the models it was built with; refuse it if the installed models differ.
 
         ``features`` must name the backend the map was built with (None: take the map's).
         ``precision`` (fp32, fp16, int8) picks the shipped ONNX variants; None takes the map's
         (its header's ``precision``); another than the map was built with is refused.
-        ``engine`` runs the ONNX models: ``onnxruntime`` (default) or ``openvino`` (optional extra;
-        the same files, f32 inference, so the same map serves both).
+        ``engine`` runs the ONNX models: ``auto`` (default: OpenVINO when the optional extra is
+        installed, else onnxruntime), ``onnxruntime`` or ``openvino`` (the same files, f32 inference,
+        so the same map serves both); ``.engine`` says which ran.
         ``diversity`` = (metres, degrees): retrieved keyframes closer than this to a better-ranked
         one are passed over (``retrieval.topk_diverse``); None keeps the plain top-k.
         ``parallel``: local features in a worker thread beside retrieval (module doc); None: when
@@ -281,6 +286,7 @@ class Localizer:
         rmap = load_map(map_path)
         h = rmap.header
         precision = _check_precision(precision or rmap.precision)
+        engine = resolve_engine(engine)
         backend = h["features"]["backend"]
         if features is not None and features.lower() != backend:
             raise MapMismatchError(f"{map_path}: map built with {backend!r} features, asked for {features!r}; "
@@ -292,8 +298,10 @@ class Localizer:
         check_compatible(h, map_path, {"name": extractor.name, "sha256": getattr(extractor, "sha256", None)},
                          {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256},
                          precision=precision)
-        return cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search,
-                   diversity=diversity, view_cache=view_cache, precision=precision, parallel=parallel)
+        loc = cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search,
+                  diversity=diversity, view_cache=view_cache, precision=precision, parallel=parallel)
+        loc.engine = engine
+        return loc
 
     # ----------------------------------------------------------------- per frame
 

@@ -23,6 +23,19 @@ PREFIX = "rgbd_reloc."
 KINDS = ("local", "global-rgb", "global-depth")
 REQUIRED = ("kind", "name", "input", "size_rule", "outputs")
 BACKENDS = ("onnxruntime", "openvino")
+ENGINES = ("auto",) + BACKENDS
+
+
+def resolve_engine(engine: str = "auto") -> str:
+    """The backend an engine name stands for: ``auto`` is OpenVINO when the package is installed
+    (the ``openvino`` extra; the same files, f32), else onnxruntime. OpenVINO is the faster here:
+    XFeat 15.6 against 27.1 ms at two threads, 26.7 against 35.8 at one (BENCHMARKS.md)."""
+    if engine == "auto":
+        import importlib.util
+        return "openvino" if importlib.util.find_spec("openvino") is not None else "onnxruntime"
+    if engine not in BACKENDS:
+        raise ModelError(f"unknown engine {engine!r}; one of {', '.join(ENGINES)}")
+    return engine
 # Default file of each kind in models/; precision variants are <stem>.<precision>.onnx.
 DEFAULT_FILES = {"local": "xfeat", "xfeat": "xfeat", "global-rgb": "global-rgb",
                  "global-depth": "global-depth", "superpoint": "superpoint"}
@@ -99,8 +112,9 @@ class OnnxModel:
     def __init__(self, path, threads: int | None = None, backend: str = "onnxruntime",
                  precision_hint: str = "f32"):
         self.path = Path(path)
-        if backend not in BACKENDS:
-            raise ModelError(f"{self.path}: unknown backend {backend!r}; one of {', '.join(BACKENDS)}")
+        if backend not in ENGINES:
+            raise ModelError(f"{self.path}: unknown backend {backend!r}; one of {', '.join(ENGINES)}")
+        backend = resolve_engine(backend)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: model file not found")
         self.backend = backend

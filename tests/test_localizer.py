@@ -11,6 +11,7 @@ from rgbd_reloc.runtime.frames import open_frames
 from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error
 from rgbd_reloc.runtime.localizer import Localizer
 from rgbd_reloc.runtime.mapfile import MapMismatchError, build_map
+from rgbd_reloc.runtime.onnx_model import resolve_engine
 
 MAP_IDX = range(0, 150, 5)      # 30 keyframes
 QUERY_IDX = range(2, 150, 15)   # 10 queries, each 2 frames from a keyframe (kitchen-easy's spacing)
@@ -103,14 +104,21 @@ def test_same_answer_from_another_thread(kitchen, localizer):
 
 
 def test_openvino_engine_gives_the_onnxruntime_poses(kitchen, localizer):
-    """The same map and ONNX files under OpenVINO (f32): the same keyframes, inliers within a few, poses within 1 mm."""
-    # openvino comes with the dev extra (pyproject.toml), which the test command installs
+    """The same map and ONNX files under OpenVINO (f32): the same keyframes, inliers within a few,
+    poses within 1 mm. With OpenVINO installed (the dev extra, which the test command installs) the
+    default engine ``auto`` is OpenVINO."""
     src, path = kitchen
+    assert resolve_engine("auto") == "openvino" and localizer.engine == "openvino"
+    assert localizer.extractor.model.backend == "openvino"
+    ort = Localizer.from_map(path, alpha="auto", topk=3, engine="onnxruntime")
     ov = Localizer.from_map(path, alpha="auto", topk=3, engine="openvino")
+    assert ort.engine == "onnxruntime" and ort.extractor.model.backend == "onnxruntime"
     assert ov.extractor.model.backend == "openvino"
+    with pytest.raises(ValueError, match="unknown engine"):
+        Localizer.from_map(path, engine="tensorrt")
     for i in QUERY_IDX[:4]:
         q = src[i]
-        a = localizer.localize(q.color(), q.depth(), q.intrinsics)
+        a = ort.localize(q.color(), q.depth(), q.intrinsics)
         b = ov.localize(q.color(), q.depth(), q.intrinsics)
         assert a.ok and b.ok, (a.reason, b.reason)
         assert a.retrieved == b.retrieved

@@ -123,8 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", required=True, help="map folder, or frame directory (built and cached per backend)")
     p.add_argument("--features", default="xfeat", help="local backends, comma-separated (xfeat,sift,asift,orb)")
     p.add_argument("--threads", default="0", help="thread counts, comma-separated; 0 = all cores")
-    p.add_argument("--engine", default="onnxruntime",
-                   help="ONNX engines, comma-separated: onnxruntime, openvino (needs the openvino extra)")
+    p.add_argument("--engine", default="auto",
+                   help="ONNX engines, comma-separated: auto (default: openvino when installed, else onnxruntime), "
+                        "onnxruntime, openvino (needs the openvino extra)")
     p.add_argument("--precision", default="fp32",
                    help="model precisions, comma-separated: fp32, fp16, int8 (a map per precision: give a "
                         "frame directory as --map to build and cache them)")

@@ -127,11 +127,11 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
                 threads: int | None = None, viz_dir=None, limit: int | None = None,
                 global_desc: str | None = None, cache_dir=None, refine: str | None = None,
                 tum_camera: str | None = None, diversity=DIVERSITY, log=print, precision: str | None = None,
-                engine: str = "onnxruntime") -> dict:
+                engine: str = "auto") -> dict:
     """Localize every query frame, writing results as they come; returns the summary (with metrics if GT).
 
     ``precision`` (fp32, fp16, int8; None: the map's) picks the ONNX model variants; ``engine``
-    (onnxruntime, openvino) runs them."""
+    (auto, onnxruntime, openvino) runs them."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     src = open_frames(queries, tum_camera=tum_camera)
@@ -145,7 +145,7 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
     load_ms = (time.perf_counter() - t_load) * 1e3
     settings = {"format": RUN_FORMAT, "queries": str(Path(queries).resolve()), "map": str(Path(mpath).resolve()),
                 "features": loc.map.header["features"]["backend"], "global": loc.map.header["global"]["type"],
-                "precision": loc.precision, "engine": engine, "alpha": a, "topk": int(topk), "refine": conf.refine,
+                "precision": loc.precision, "engine": loc.engine, "alpha": a, "topk": int(topk), "refine": conf.refine,
                 "diversity": None if diversity is None else [float(x) for x in diversity]}
     run_json = out / "run.json"
     if run_json.is_file():
@@ -260,10 +260,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--precision", choices=PRECISIONS, default=None,
                     help="ONNX model variants (models/<stem>.<precision>.onnx); must be the map's "
                          "(default: the map's; fp32 when a map is built from frames)")
-    ap.add_argument("--engine", choices=["onnxruntime", "openvino"], default="onnxruntime",
-                    help="what runs the ONNX models: onnxruntime (default) or OpenVINO's CPU runtime (needs the "
-                         "openvino extra; the same files in f32; 1.36x onnxruntime on XFeat on this project's Xeon, "
-                         "docs/bench_models.md)")
+    ap.add_argument("--engine", choices=["auto", "onnxruntime", "openvino"], default="auto",
+                    help="what runs the ONNX models: auto (default: OpenVINO's CPU runtime when the openvino extra "
+                         "is installed, else onnxruntime), onnxruntime, or openvino (the same files in f32; XFeat "
+                         "15.6 against 27.1 ms at two threads on this project's Xeon, BENCHMARKS.md)")
     ap.add_argument("--refine", choices=["none", "pnp", "icp", "pnp+icp"], default=None,
                     help="pose refinement after RANSAC (default: the pose stage's, PoseConfig.refine)")
     ap.add_argument("--diversity", default=",".join(f"{x:g}" for x in DIVERSITY), metavar="METRES,DEGREES|none",
