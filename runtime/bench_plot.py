@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 
 COLOURS = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140),
-           (194, 119, 227), (127, 127, 127)]  # BGR
+           (194, 119, 227), (127, 127, 127), (34, 189, 188), (207, 190, 23)]  # BGR
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
@@ -62,9 +62,10 @@ def line_chart(series: dict[str, list[tuple[float, float]]], path, title: str, x
     cv2.imwrite(str(path), img)
 
 
-def bar_chart(groups: dict[str, dict[str, float]], path, title: str, ylabel: str, size=(820, 460)) -> None:
-    """Stacked bars: one bar per group (e.g. a configuration), one stack segment per stage."""
-    w, h = size
+def bar_chart(groups: dict[str, dict[str, float]], path, title: str, ylabel: str, size=None) -> None:
+    """Stacked bars: one bar per group (e.g. a configuration), one stack segment per stage. A group's
+    name is written under its bar one word a line; the picture widens with the number of groups."""
+    w, h = size or (max(820, 240 + 62 * len(groups)), 480)
     left, right, top, bottom = 60, 180, 40, 90
     img = np.full((h, w, 3), 255, np.uint8)
     stages = list(dict.fromkeys(s for g in groups.values() for s in g))
@@ -86,9 +87,8 @@ def bar_chart(groups: dict[str, dict[str, float]], path, title: str, ylabel: str
             cv2.rectangle(img, (x0, yb), (x1, ya), COLOURS[j % len(COLOURS)], -1)
             base += v
         _text(img, f"{base:.0f}", (x0, int(h - bottom - base / ymax * (h - top - bottom)) - 5))
-        _text(img, gname[:14], (x0 - 5, h - bottom + 18), 0.4)
-        if len(gname) > 14:
-            _text(img, gname[14:28], (x0 - 5, h - bottom + 34), 0.4)
+        for k, word in enumerate(gname.split()[:5]):
+            _text(img, word[:9], (x0 - 4, h - bottom + 16 + 14 * k), 0.38)
     cv2.rectangle(img, (left, top), (w - right, h - bottom), (0, 0, 0), 1)
     for j, s in enumerate(stages):
         c = COLOURS[j % len(COLOURS)]
@@ -97,6 +97,20 @@ def bar_chart(groups: dict[str, dict[str, float]], path, title: str, ylabel: str
     _text(img, title, (left, 25), 0.6, thick=2)
     _text(img, ylabel, (5, top - 8))
     cv2.imwrite(str(path), img)
+
+
+def plot_latency(rows: list[dict], path) -> None:
+    """``reloc-bench latency`` rows as stacked bars, one per configuration: the calling thread's
+    timeline (with parallel stages the local features overlap the rest, and only the wait for them
+    is on that timeline, so each bar adds up to about the total)."""
+    short = {"onnxruntime": "ort", "openvino": "ov"}
+    groups = {}
+    for r in rows:
+        skip = {"total", "local_features"} if r.get("parallel") else {"total"}
+        name = (f"{r['features']} {short.get(r.get('engine'), r.get('engine'))} {r.get('precision', 'fp32')} "
+                f"t={r['threads'] or 'all'} {'par' if r.get('parallel') else 'seq'}")
+        groups[name] = {k: v["median"] for k, v in r["stages_ms"].items() if k not in skip and "." not in k}
+    bar_chart(groups, path, "Median latency per stage (ms); parallel: the calling thread's stages", "ms")
 
 
 def plot_scale(rows: list[dict], path) -> None:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import cv2
+
 from rgbd_reloc.runtime.cli.bench import main
 from rgbd_reloc.runtime.demo import demo_dir
 
@@ -13,7 +15,7 @@ def test_latency_rows_for_each_engine(tmp_path, capsys):
     out = tmp_path / "lat.json"
     rc = main(["latency", str(root / "query"), "--map", str(root / "map"), "--engine", "onnxruntime,openvino",
                "--threads", "1", "--parallel", "off,on", "--rounds", "2", "--limit", "4",
-               "--cache", str(tmp_path / "cache"), "--json", str(out)])
+               "--cache", str(tmp_path / "cache"), "--json", str(out), "--plot", str(tmp_path / "lat.png")])
     assert rc == 0
     rows = json.loads(out.read_text())["latency"]
     assert [(r["engine"], r["parallel"]) for r in rows] == [("onnxruntime", False), ("onnxruntime", True),
@@ -37,5 +39,7 @@ def test_latency_rows_for_each_engine(tmp_path, capsys):
             assert "local_features_wait" not in st
             assert 0.5 * st["total"]["median"] < parts < 1.5 * st["total"]["median"]
         assert r["peak_rss_mib"] > 50 and r["map_keyframes"] == 40
+    img = cv2.imread(str(tmp_path / "lat.png"))
+    assert img is not None and img.shape[1] >= 820 and (img < 250).any()   # a picture with bars
     table = capsys.readouterr().out
     assert "| xfeat | onnxruntime | fp32 | 1 | no |" in table and "| xfeat | openvino | fp32 | 1 | yes |" in table

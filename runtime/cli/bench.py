@@ -70,12 +70,8 @@ def cmd_latency(a) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"latency": rows}, indent=1) + "\n")
     if a.plot:
-        from ..bench_plot import bar_chart
-        groups = {f"{r['features']} {r.get('engine', 'onnxruntime')} {r.get('precision', 'fp32')} "
-                  f"t={r['threads'] or 'all'}{' par' if r.get('parallel') else ''}":
-                  {k: v["median"] for k, v in r["stages_ms"].items() if k not in ("total",) and "." not in k}
-                  for r in rows}
-        bar_chart(groups, a.plot, "Median latency per stage (ms)", "ms")
+        from ..bench_plot import plot_latency
+        plot_latency(rows, a.plot)
     return 0
 
 
