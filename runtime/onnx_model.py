@@ -12,6 +12,7 @@ the depth branch (docs/bench_models.md).
 from __future__ import annotations
 
 import hashlib
+import functools
 import json
 import os
 from pathlib import Path
@@ -23,19 +24,36 @@ PREFIX = "rgbd_reloc."
 KINDS = ("local", "global-rgb", "global-depth")
 REQUIRED = ("kind", "name", "input", "size_rule", "outputs")
 BACKENDS = ("onnxruntime", "openvino")
-ENGINES = ("auto",) + BACKENDS
+# Engines: a backend, ``openvino-bf16`` (OpenVINO with bf16 inference precision: on CPUs with
+# native bf16 (AVX512-BF16 / AMX) it computes in bf16, elsewhere OpenVINO keeps f32), or ``auto``.
+ENGINES = ("auto",) + BACKENDS + ("openvino-bf16",)
 
 
 def resolve_engine(engine: str = "auto") -> str:
-    """The backend an engine name stands for: ``auto`` is OpenVINO when the package is installed
-    (the ``openvino`` extra; the same files, f32), else onnxruntime. OpenVINO is the faster here:
-    XFeat 15.6 against 27.1 ms at two threads, 26.7 against 35.8 at one (BENCHMARKS.md)."""
+    """The engine an engine name stands for. ``auto``: OpenVINO when the package is installed (the
+    ``openvino`` extra; the same files), computing in bf16 where the CPU does so natively
+    (``openvino-bf16``: OpenVINO's own default there) and in f32 elsewhere; onnxruntime without
+    OpenVINO. On this project's Xeon (AMX): end to end 56.0 ms with openvino-bf16, 68.8 ms with
+    openvino f32, with the same full success on every kitchen protocol (BENCHMARKS.md)."""
     if engine == "auto":
         import importlib.util
-        return "openvino" if importlib.util.find_spec("openvino") is not None else "onnxruntime"
-    if engine not in BACKENDS:
+        if importlib.util.find_spec("openvino") is None:
+            return "onnxruntime"
+        return "openvino-bf16" if _cpu_has_bf16() else "openvino"
+    if engine not in ENGINES:
         raise ModelError(f"unknown engine {engine!r}; one of {', '.join(ENGINES)}")
     return engine
+
+
+@functools.lru_cache(maxsize=1)
+def _cpu_has_bf16() -> bool:
+    """Whether OpenVINO's CPU plugin computes bf16 natively here (AVX512-BF16 or AMX); elsewhere a
+    bf16 hint would be emulated, slower than f32."""
+    try:
+        import openvino as ov
+        return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    except Exception:  # noqa: BLE001 - no usable OpenVINO CPU plugin: no bf16
+        return False
 # Default file of each kind in models/; precision variants are <stem>.<precision>.onnx.
 DEFAULT_FILES = {"local": "xfeat", "xfeat": "xfeat", "global-rgb": "global-rgb",
                  "global-depth": "global-depth", "superpoint": "superpoint"}
@@ -104,7 +122,8 @@ class OnnxModel:
 
     ``backend="onnxruntime"`` (default) or ``"openvino"`` (the optional OpenVINO CPU runtime, f32
     inference precision unless ``precision_hint`` says otherwise: OpenVINO would otherwise pick
-    bf16 on CPUs that have it). Both give the same ``.meta``, ``.input_name``, ``.input_type``,
+    bf16 on CPUs that have it), ``"openvino-bf16"`` (OpenVINO with the bf16 hint; ``.backend`` is
+    then ``openvino``, ``.engine`` the name given) or ``"auto"`` (``resolve_engine``). Both give the same ``.meta``, ``.input_name``, ``.input_type``,
     ``.output_names`` and ``.run()``. The OpenVINO backend compiles the graph for each input shape
     it is given (a few shapes are kept), so the first call at a new size is slow.
     """
@@ -114,7 +133,11 @@ class OnnxModel:
         self.path = Path(path)
         if backend not in ENGINES:
             raise ModelError(f"{self.path}: unknown backend {backend!r}; one of {', '.join(ENGINES)}")
-        backend = resolve_engine(backend)
+        self.engine = resolve_engine(backend)
+        if self.engine == "openvino-bf16":
+            backend, precision_hint = "openvino", "bf16"
+        else:
+            backend = self.engine
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: model file not found")
         self.backend = backend

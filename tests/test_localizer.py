@@ -106,10 +106,10 @@ def test_same_answer_from_another_thread(kitchen, localizer):
 def test_openvino_engine_gives_the_onnxruntime_poses(kitchen, localizer):
     """The same map and ONNX files under OpenVINO (f32): the same keyframes, inliers within a few,
     poses within 1 mm. With OpenVINO installed (the dev extra, which the test command installs) the
-    default engine ``auto`` is OpenVINO."""
+    default engine ``auto`` is OpenVINO, in bf16 where the CPU has it natively."""
     src, path = kitchen
-    assert resolve_engine("auto") == "openvino" and localizer.engine == "openvino"
-    assert localizer.extractor.model.backend == "openvino"
+    assert resolve_engine("auto") in ("openvino", "openvino-bf16") and localizer.engine == resolve_engine("auto")
+    assert localizer.extractor.model.backend == "openvino" and localizer.extractor.model.engine == localizer.engine
     ort = Localizer.from_map(path, alpha="auto", topk=3, engine="onnxruntime")
     ov = Localizer.from_map(path, alpha="auto", topk=3, engine="openvino")
     assert ort.engine == "onnxruntime" and ort.extractor.model.backend == "onnxruntime"
@@ -124,6 +124,9 @@ def test_openvino_engine_gives_the_onnxruntime_poses(kitchen, localizer):
         assert a.retrieved == b.retrieved
         assert abs(a.inliers - b.inliers) <= max(3, 0.02 * a.inliers)
         assert translation_error(a.pose, b.pose) < 1e-3 and rotation_error_deg(a.pose, b.pose) < 0.05
+        # the default engine (bf16 on a CPU with native bf16): a few mm from f32, not bit-equal
+        c = localizer.localize(q.color(), q.depth(), q.intrinsics)
+        assert c.ok and translation_error(a.pose, c.pose) < 0.01 and rotation_error_deg(a.pose, c.pose) < 0.5
 
 
 def test_parallel_stages_give_the_sequential_answers(kitchen):

@@ -27,6 +27,7 @@ from ..frames import FrameFormatError, open_frames
 from ..geometry import tum_line
 from ..localizer import BACKENDS, DIVERSITY, GLOBAL_KINDS, Localizer, default_features, default_global
 from ..mapfile import PRECISIONS, MapFormatError, MapMismatchError, build_map, read_header
+from ..onnx_model import ENGINES
 from ..metrics import evaluate, format_table
 from ..pose import PoseConfig
 from .common import progress
@@ -260,10 +261,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--precision", choices=PRECISIONS, default=None,
                     help="ONNX model variants (models/<stem>.<precision>.onnx); must be the map's "
                          "(default: the map's; fp32 when a map is built from frames)")
-    ap.add_argument("--engine", choices=["auto", "onnxruntime", "openvino"], default="auto",
+    ap.add_argument("--engine", choices=list(ENGINES), default="auto",
                     help="what runs the ONNX models: auto (default: OpenVINO's CPU runtime when the openvino extra "
-                         "is installed, else onnxruntime), onnxruntime, or openvino (the same files in f32; XFeat "
-                         "15.6 against 27.1 ms at two threads on this project's Xeon, BENCHMARKS.md)")
+                         "is installed, in bf16 where the CPU computes bf16 natively, else onnxruntime), onnxruntime, "
+                         "openvino (the same files in f32; XFeat 18.7 against 30.0 ms for onnxruntime at two threads "
+                         "on this project's Xeon), or openvino-bf16 (end to end 56.0 against 68.8 ms for openvino "
+                         "there, the same full success; BENCHMARKS.md)")
     ap.add_argument("--refine", choices=["none", "pnp", "icp", "pnp+icp"], default=None,
                     help="pose refinement after RANSAC (default: the pose stage's, PoseConfig.refine)")
     ap.add_argument("--diversity", default=",".join(f"{x:g}" for x in DIVERSITY), metavar="METRES,DEGREES|none",
