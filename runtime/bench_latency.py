@@ -95,16 +95,13 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     ok = 0
     warm = frames[:warmup]
     for n, fr in enumerate(warm + frames):
-        t = time.perf_counter()
-        color, depth = fr.rgbd()
-        decode = (time.perf_counter() - t) * 1e3
-        res = loc.localize(color, depth, src.intrinsics)
+        # decode included: Localizer.localize_frame times it, and overlaps it with the features
+        # when the stages run in parallel
+        res = loc.localize_frame(fr)
         if n < len(warm):
             continue
         ok += bool(res.ok)
         tm = dict(res.timings)
-        tm["decode"] = decode
-        tm["total"] = tm.get("total", 0.0) + decode
         for k, v in tm.items():
             stages.setdefault(k, []).append(v)
     total = np.asarray(stages["total"])

@@ -28,7 +28,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -305,36 +305,39 @@ class Localizer:
 
     # ----------------------------------------------------------------- per frame
 
-    def _fit_to_map(self, color, depth, intr: Intrinsics):
+    def _color_in(self, color_bgr, intr: Intrinsics):
+        """The checked colour image at the map's resolution and its intrinsics."""
+        if not isinstance(intr, Intrinsics):
+            raise TypeError(f"intrinsics must be an Intrinsics, got {type(intr).__name__}")
+        color = np.asarray(color_bgr)
+        if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
+            raise ValueError(f"colour must be HxWx3 uint8 BGR, got {color.dtype} {color.shape}")
+        if color.shape[:2] != (intr.height, intr.width):
+            raise ValueError(f"colour is {color.shape[1]}x{color.shape[0]}, intrinsics say {intr.width}x{intr.height}")
         W, H = self.intrinsics.width, self.intrinsics.height
         if (intr.width, intr.height) == (W, H):
-            return color, depth, intr
+            return color, intr
         if abs(intr.width / intr.height - W / H) > 0.01 * W / H:
             raise ValueError(f"query is {intr.width}x{intr.height}, the map's frames are {W}x{H}: the aspect "
                              "ratios differ, so the query cannot be rescaled to the map; rebuild the map "
                              "with frames of this camera")
         color = cv2.resize(color, (W, H), interpolation=cv2.INTER_AREA if intr.width > W else cv2.INTER_LINEAR)
-        if depth is not None:
-            depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
-        return color, depth, intr.scaled(W, H)
+        return color, intr.scaled(W, H)
 
-    @staticmethod
-    def _check_inputs(color, depth, intr):
-        if not isinstance(intr, Intrinsics):
-            raise TypeError(f"intrinsics must be an Intrinsics, got {type(intr).__name__}")
-        color = np.asarray(color)
-        if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
-            raise ValueError(f"colour must be HxWx3 uint8 BGR, got {color.dtype} {color.shape}")
-        if color.shape[:2] != (intr.height, intr.width):
-            raise ValueError(f"colour is {color.shape[1]}x{color.shape[0]}, intrinsics say {intr.width}x{intr.height}")
-        if depth is not None:
-            depth = np.asarray(depth)
-            if depth.ndim != 2 or depth.shape != color.shape[:2]:
-                raise ValueError(f"depth must be HxW like the colour ({color.shape[1]}x{color.shape[0]}), "
-                                 f"got shape {depth.shape}")
-            depth = np.nan_to_num(depth.astype(np.float32, copy=False), nan=0.0, posinf=0.0, neginf=0.0)
-            depth[depth < 0] = 0.0
-        return color, depth
+    def _depth_in(self, depth_m, intr: Intrinsics):
+        """The checked depth (float32 metres, 0 invalid) at the map's resolution, or None when there
+        is none or none of it is valid. ``intr``: the query's (the colour's) intrinsics."""
+        if depth_m is None:
+            return None
+        depth = np.asarray(depth_m)
+        if depth.ndim != 2 or depth.shape != (intr.height, intr.width):
+            raise ValueError(f"depth must be HxW like the colour ({intr.width}x{intr.height}), got shape {depth.shape}")
+        depth = np.nan_to_num(depth.astype(np.float32, copy=False), nan=0.0, posinf=0.0, neginf=0.0)
+        depth[depth < 0] = 0.0
+        W, H = self.intrinsics.width, self.intrinsics.height
+        if (intr.width, intr.height) != (W, H):
+            depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
+        return depth if (depth > 0).any() else None
 
     def _timed_features(self, color):
         t = time.perf_counter()
@@ -387,38 +390,70 @@ class Localizer:
         """Pose of one RGB-D frame in the map's world frame, or ``ok=False`` with the reason."""
         with self._lock, (self._blas.limit(limits=1, user_api="blas") if self._blas else nullcontext()):
             t_all = time.perf_counter()
-            color, depth = self._check_inputs(color_bgr, depth_m, intrinsics)
-            color, depth, intr = self._fit_to_map(color, depth, intrinsics)
-            if depth is not None and not (depth > 0).any():
-                depth = None
-            local = self._submit(self._timed_features, color)
-            idx, dist, a, stats, tm = self.retrieve(color, depth)
+            color, intr = self._color_in(color_bgr, intrinsics)
+            depth = self._depth_in(depth_m, intrinsics)
+            return self._localize(color, depth, intr, t_all, self._submit(self._timed_features, color), {})
+
+    def localize_frame(self, frame) -> LocalizationResult:
+        """``localize`` of a ``frames.Frame`` read from disk, the decode included in the timings
+        (``decode``, and ``total`` from before it). With parallel stages the worker decodes the
+        colour image and goes straight on to its local features while this thread decodes the
+        depth, so the depth's decode (a 16-bit PNG, the slower of the two) is off the features' path."""
+        with self._lock, (self._blas.limit(limits=1, user_api="blas") if self._blas else nullcontext()):
+            t_all = time.perf_counter()
+            if not self.parallel:
+                color_bgr, depth_m = frame.rgbd()
+                tm0 = {"decode": (time.perf_counter() - t_all) * 1e3}
+                color, intr = self._color_in(color_bgr, frame.intrinsics)
+                depth = self._depth_in(depth_m, frame.intrinsics)
+                return self._localize(color, depth, intr, t_all, None, tm0)
+            colour: Future = Future()
+
+            def decode_and_extract():
+                try:
+                    c = self._color_in(frame.color(), frame.intrinsics)
+                except BaseException as e:
+                    colour.set_exception(e)
+                    raise
+                colour.set_result(c)
+                return self._timed_features(c[0])
+
+            local = self._submit(decode_and_extract)
+            depth = self._depth_in(frame.depth() if frame.depth_path is not None else None, frame.intrinsics)
+            color, intr = colour.result()
+            tm0 = {"decode": (time.perf_counter() - t_all) * 1e3}
+            return self._localize(color, depth, intr, t_all, local, tm0)
+
+    def _localize(self, color, depth, intr: Intrinsics, t_all: float, local, tm0: dict) -> LocalizationResult:
+        """The stages after the inputs: ``local`` is the worker's features future (None: extract here)."""
+        idx, dist, a, stats, tm = self.retrieve(color, depth)
+        tm = {**tm0, **tm}
+        t = time.perf_counter()
+        views = [self.view(i) for i in idx]
+        tm["views"] = (time.perf_counter() - t) * 1e3
+        scene = None
+        if local is not None and depth is not None:
+            # while the worker extracts features: the candidates' ICP targets, the query's points
             t = time.perf_counter()
-            views = [self.view(i) for i in idx]
-            tm["views"] = (time.perf_counter() - t) * 1e3
-            scene = None
-            if local is not None and depth is not None:
-                # while the worker extracts features: the candidates' ICP targets, the query's points
-                t = time.perf_counter()
-                scene = DepthQuery(depth, intr, views, self.pose_config.icp).prepare(self.pose_config.icp.strides)
-                tm["pose_prep"] = (time.perf_counter() - t) * 1e3
-            if local is None:
-                feats, tm["local_features"] = self._timed_features(color)
-            else:
-                t = time.perf_counter()
-                feats, tm["local_features"] = local.result()
-                tm["local_features_wait"] = (time.perf_counter() - t) * 1e3
+            scene = DepthQuery(depth, intr, views, self.pose_config.icp).prepare(self.pose_config.icp.strides)
+            tm["pose_prep"] = (time.perf_counter() - t) * 1e3
+        if local is None:
+            feats, tm["local_features"] = self._timed_features(color)
+        else:
             t = time.perf_counter()
-            est = estimate_pose(feats, depth, intr, views, self.pose_config, scene=scene, executor=self._worker)
-            tm["pose"] = (time.perf_counter() - t) * 1e3
-            for k, v in (getattr(est, "timings", None) or {}).items():
-                tm[f"pose.{k}"] = float(v)
-            tm["total"] = (time.perf_counter() - t_all) * 1e3
-            ok = bool(est.ok and est.T_wc is not None)
-            return LocalizationResult(
-                ok=ok, status="ok" if ok else "not_localized", reason="" if ok else (est.reason or "rejected"),
-                pose=np.asarray(est.T_wc) if ok else None, confidence=float(est.confidence or 0.0),
-                inliers=_count(est.inliers), retrieved=[v.name for v in views], timings=tm,
-                alpha=a, method=str(getattr(est, "method", "")), num_correspondences=int(
-                    getattr(est, "num_correspondences", 0) or 0),
-                retrieval_distances=[float(x) for x in dist], query_stats=stats)
+            feats, tm["local_features"] = local.result()
+            tm["local_features_wait"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        est = estimate_pose(feats, depth, intr, views, self.pose_config, scene=scene, executor=self._worker)
+        tm["pose"] = (time.perf_counter() - t) * 1e3
+        for k, v in (getattr(est, "timings", None) or {}).items():
+            tm[f"pose.{k}"] = float(v)
+        tm["total"] = (time.perf_counter() - t_all) * 1e3
+        ok = bool(est.ok and est.T_wc is not None)
+        return LocalizationResult(
+            ok=ok, status="ok" if ok else "not_localized", reason="" if ok else (est.reason or "rejected"),
+            pose=np.asarray(est.T_wc) if ok else None, confidence=float(est.confidence or 0.0),
+            inliers=_count(est.inliers), retrieved=[v.name for v in views], timings=tm,
+            alpha=a, method=str(getattr(est, "method", "")), num_correspondences=int(
+                getattr(est, "num_correspondences", 0) or 0),
+            retrieval_distances=[float(x) for x in dist], query_stats=stats)

@@ -15,6 +15,7 @@ import hashlib
 import functools
 import json
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ BACKENDS = ("onnxruntime", "openvino")
 # Engines: a backend, ``openvino-bf16`` (OpenVINO with bf16 inference precision: on CPUs with
 # native bf16 (AVX512-BF16 / AMX) it computes in bf16, elsewhere OpenVINO keeps f32), or ``auto``.
 ENGINES = ("auto",) + BACKENDS + ("openvino-bf16",)
+_OV_INPUT_LOCK = threading.Lock()
 
 
 def resolve_engine(engine: str = "auto") -> str:
@@ -238,7 +240,14 @@ class OnnxModel:
             feeds = {k: np.asarray(v, np.float16) for k, v in feeds.items()}
         if self.backend == "openvino":
             req, ports = self._ov_request(feeds)
-            res = req.infer(feeds)
+            # Two models run from two threads (the Localizer's parallel stages) deadlocked now and
+            # then in OpenVINO's Python input dispatch (both threads stuck in request.get_tensor):
+            # the inputs are handed over under one process-wide lock, as tensors sharing the
+            # caller's arrays, and the inference itself runs outside it.
+            with _OV_INPUT_LOCK:
+                for k, v in feeds.items():
+                    req.set_tensor(k, self._ov.Tensor(np.ascontiguousarray(v), shared_memory=True))
+            res = req.infer()
             # the request owns its output buffers and reuses them on the next call: copy
             outs = [np.array(res[p]) for p in ports]
         else:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import threading
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -149,3 +150,30 @@ def test_parallel_stages_give_the_sequential_answers(kitchen):
     finally:
         par.close()
     assert par._worker is None
+
+
+def test_localize_frame_gives_localize_s_answers_and_times_the_decode(kitchen, tmp_path):
+    """A Frame localized straight from disk (parallel: the worker decodes the colour and goes on to
+    its features while the depth is decoded): the poses of localize() on the decoded arrays, with
+    'decode' within 'total'; a frame whose colour file is gone raises the reader's error."""
+
+    from rgbd_reloc.runtime.frames import FrameFormatError
+    src, path = kitchen
+    for parallel in (True, False):
+        loc = Localizer.from_map(path, alpha="auto", topk=3, parallel=parallel)
+        try:
+            for i in QUERY_IDX[:3]:
+                q = src[i]
+                a = loc.localize(q.color(), q.depth(), q.intrinsics)
+                b = loc.localize_frame(q)
+                assert a.ok and b.ok and a.retrieved == b.retrieved and a.inliers == b.inliers
+                np.testing.assert_allclose(b.pose, a.pose, atol=1e-9)
+                assert 0 < b.timings["decode"] < b.timings["total"] and "decode" not in a.timings
+            # the colour file missing: the reader's error, from the worker or from here
+            q = src[QUERY_IDX[0]]
+            gone = replace(q, color_path=tmp_path / "missing.png")
+            with pytest.raises(FrameFormatError, match="not found"):
+                loc.localize_frame(gone)
+            assert loc.localize_frame(q).ok                  # and the next frame is fine
+        finally:
+            loc.close()

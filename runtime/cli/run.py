@@ -176,10 +176,10 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
         for fr in progress(todo, desc="localize", total=len(todo)):
             rec = {"name": fr.name, "index": fr.index, "timestamp": fr.timestamp}
             try:
-                color, depth = fr.rgbd()
-                r = loc.localize(color, depth, fr.intrinsics)
+                r = loc.localize_frame(fr)
                 rec.update(r.to_dict())
                 if viz is not None and r.retrieved:
+                    color, depth = fr.rgbd()
                     _viz_matches(loc, color, depth, fr.intrinsics, r, viz / f"{fr.name}.png", match_image,
                                  write_png)
             except (FrameFormatError, ValueError) as e:
