@@ -103,7 +103,7 @@ def plot_latency(rows: list[dict], path) -> None:
     """``reloc-bench latency`` rows as stacked bars, one per configuration: the calling thread's
     timeline (with parallel stages the local features overlap the rest, and only the wait for them
     is on that timeline, so each bar adds up to about the total)."""
-    short = {"onnxruntime": "ort", "openvino": "ov"}
+    short = {"onnxruntime": "ort", "openvino": "ov", "openvino-bf16": "ov-bf16"}
     groups = {}
     for r in rows:
         skip = {"total", "local_features"} if r.get("parallel") else {"total"}
