@@ -262,15 +262,13 @@ class DepthQuery:
     @cached_property
     def stack(self) -> _Stack | None:
         """The candidates' targets stacked (None when no candidate has depth), built on first use."""
-        targets = [_target(c) for c in self.candidates if c.depth is not None and c.depth_intrinsics is not None]
+        targets = [_target(c) for c in self.candidates if has_depth(c)]
         return _Stack(targets) if targets else None
 
     def subset(self, which) -> "DepthQuery":
         """The same query against the candidates numbered in ``which`` (its points shared)."""
-        sub = DepthQuery.__new__(DepthQuery)
-        sub.depth, sub.intrinsics, sub.max_range = self.depth, self.intrinsics, self.max_range
-        sub.candidates = [self.candidates[int(i)] for i in which]
-        sub._points = self._points
+        sub = DepthQuery(self.depth, self.intrinsics, [self.candidates[int(i)] for i in which])
+        sub.max_range, sub._points = self.max_range, self._points
         return sub
 
     def prepare(self, strides=()) -> "DepthQuery":
@@ -288,6 +286,11 @@ class DepthQuery:
         if s not in self._points:
             self._points[s] = query_points(self.depth, self.intrinsics, s, self.max_range)
         return self._points[s]
+
+
+def has_depth(kf) -> bool:
+    """Whether a keyframe view has a depth image for ICP."""
+    return kf.depth is not None and kf.depth_intrinsics is not None
 
 
 def _scene(query_depth, intrinsics, candidates, conf, scene: DepthQuery | None) -> DepthQuery:
@@ -504,11 +507,11 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     """Depth-only pose of the query against the candidates' depth (module doc); gated. ``scene``:
     the same query and candidates already prepared (``DepthQuery``)."""
     conf = conf or IcpConfig()
-    if _has_target(candidates) is None:
+    sc = _scene(query_depth, intrinsics, candidates, conf, scene)
+    if sc.stack is None:
         return IcpResult(False, None, reason="no keyframe depth for ICP")
     if query_depth is None or not (np.asarray(query_depth) > 0).any():
         return IcpResult(False, None, reason="no valid query depth")
-    sc = _scene(query_depth, intrinsics, candidates, conf, scene)
     targets = sc.stack
     rng = np.random.default_rng(conf.seed)
     levels = [_subsample(sc.points(s), conf.max_points, rng) for s in conf.strides]
@@ -550,11 +553,6 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     else:
         res.ok = True
     return res
-
-
-def _has_target(candidates):
-    """Something not None when some candidate has depth for ICP, else None."""
-    return next((c for c in candidates if c.depth is not None and c.depth_intrinsics is not None), None)
 
 
 def _refine(query_depth, intrinsics, candidates, T_init, conf: IcpConfig, levels, step,

@@ -37,9 +37,9 @@ import cv2
 import numpy as np
 
 from .camera import Intrinsics
+from .icp import DepthQuery
 from .mapfile import PRECISIONS, MapMismatchError, RelocMap, check_compatible, load_map
 from .onnx_model import resolve_engine
-from .icp import DepthQuery
 from .pose import KeyframeView, PoseConfig, estimate_pose
 from .retrieval import auto_alpha, query_stats, topk_diverse
 from .search_index import FusedIndex
@@ -240,8 +240,9 @@ class Localizer:
         self._lock = threading.Lock()
         self.parallel = (usable_cores() >= 2) if parallel is None else bool(parallel)
         self._worker: ThreadPoolExecutor | None = None
-        # what runs the ONNX models (from_map sets it; a Localizer built by hand: the extractor's)
-        self.engine = getattr(getattr(extractor, "model", None), "backend", None)
+        # what runs the ONNX models: the engine of the first of them (None when all are classical)
+        models = [getattr(x, "model", None) for x in (extractor, global_rgb, global_depth)]
+        self.engine = next((m.engine for m in models if m is not None), None)
         self._blas = None
         if self.parallel:
             from threadpoolctl import ThreadpoolController
@@ -298,10 +299,8 @@ class Localizer:
         check_compatible(h, map_path, {"name": extractor.name, "sha256": getattr(extractor, "sha256", None)},
                          {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256},
                          precision=precision)
-        loc = cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search,
-                  diversity=diversity, view_cache=view_cache, precision=precision, parallel=parallel)
-        loc.engine = engine
-        return loc
+        return cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search,
+                   diversity=diversity, view_cache=view_cache, precision=precision, parallel=parallel)
 
     # ----------------------------------------------------------------- per frame
 

@@ -11,8 +11,8 @@ the depth branch (docs/bench_models.md).
 """
 from __future__ import annotations
 
-import hashlib
 import functools
+import hashlib
 import json
 import os
 import threading
@@ -125,8 +125,8 @@ class OnnxModel:
     ``backend="onnxruntime"`` (default) or ``"openvino"`` (the optional OpenVINO CPU runtime, f32
     inference precision unless ``precision_hint`` says otherwise: OpenVINO would otherwise pick
     bf16 on CPUs that have it), ``"openvino-bf16"`` (OpenVINO with the bf16 hint; ``.backend`` is
-    then ``openvino``, ``.engine`` the name given) or ``"auto"`` (``resolve_engine``). Both give the same ``.meta``, ``.input_name``, ``.input_type``,
-    ``.output_names`` and ``.run()``. The OpenVINO backend compiles the graph for each input shape
+    then ``openvino``, ``.engine`` the name given) or ``"auto"`` (``resolve_engine``). All give the
+    same ``.meta``, ``.input_name``, ``.input_type``, ``.output_names`` and ``.run()``. The OpenVINO backend compiles the graph for each input shape
     it is given (a few shapes are kept), so the first call at a new size is slow.
     """
 

@@ -34,7 +34,7 @@ import numpy as np
 from .camera import Intrinsics
 from .features import Features
 from .geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
-from .icp import DepthQuery, IcpConfig, depth_evidence, localize_depth, refine_joint, refine_pose
+from .icp import DepthQuery, IcpConfig, depth_evidence, has_depth, localize_depth, refine_joint, refine_pose
 from .matching import match_mutual
 
 
@@ -298,7 +298,7 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
 
 def _icp_possible(query_depth, cands) -> bool:
     return (query_depth is not None and bool((query_depth > 0).any())
-            and any(c.depth is not None and c.depth_intrinsics is not None for c in cands))
+            and any(has_depth(c) for c in cands))
 
 
 def _solve(query_feats, query_depth, intr, qi, Xw, conf: PoseConfig):
@@ -339,8 +339,8 @@ def _add_ms(timings: dict, key: str, t0: float) -> float:
     return t
 
 
-def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings,
-                  scene: DepthQuery | None = None, executor=None) -> PoseEstimate:
+def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings, scene: DepthQuery,
+                  executor=None) -> PoseEstimate:
     t0 = time.perf_counter()
     solved = None
     if conf.early_inliers > 0 and len(cands) >= 2 and query_depth is not None:
@@ -370,9 +370,8 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
     refined = {}
     if ("icp" in conf.refine or "joint" in conf.refine) and method == "kabsch" and _icp_possible(query_depth, cands):
-        which = range(len(cands)) if conf.refine_targets == "all" else np.unique(ci[inl])
-        rc = [cands[c] for c in which]
-        rs = scene.subset(which) if scene is not None else None
+        rs = scene if conf.refine_targets == "all" else scene.subset(np.unique(ci[inl]))
+        rc = rs.candidates
         if "joint" in conf.refine:
             Pq_in, _ = lift_keypoints(uv[inl], query_depth, intr)
             r = refine_joint(query_depth, intr, rc, T, Pq_in, Xw[inl], conf.icp, scene=rs)
@@ -394,7 +393,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
 
 
 def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: PoseConfig, base,
-          scene: DepthQuery | None = None) -> PoseEstimate:
+          scene: DepthQuery) -> PoseEstimate:
     uniq = int(len(np.unique(qi[inl])))
     ratio = uniq / max(len(np.unique(qi)), 1)
     if method == "kabsch":

@@ -61,7 +61,12 @@ def cmd_latency(a) -> int:
     # one map per (features, precision): a frame directory is built and cached once per pair
     map_for = {(f, p): resolve_map(a.map, f, a.global_desc, Path(a.cache or default_cache_dir()), log=log,
                                    precision=p) for f in feats for p in precisions}
-    parallel = [{"auto": None, "1": True, "on": True, "0": False, "off": False}[v] for v in a.parallel.split(",")]
+    modes = {"auto": None, "1": True, "on": True, "0": False, "off": False}
+    bad = [v for v in a.parallel.split(",") if v not in modes]
+    if bad:
+        print(f"--parallel takes auto, on, off (comma-separated), got {', '.join(bad)}", file=sys.stderr)
+        return 2
+    parallel = [modes[v] for v in a.parallel.split(",")]
     configs = [{"features": f, "threads": t, "alpha": a.alpha, "topk": a.topk, "engine": e, "precision": p,
                 "parallel": par}
                for f in feats for p in precisions for e in engines for t in threads for par in parallel]
