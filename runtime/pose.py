@@ -35,7 +35,7 @@ from .camera import Intrinsics
 from .features import Features
 from .geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
 from .icp import DepthQuery, IcpConfig, depth_evidence, has_depth, localize_depth, refine_joint, refine_pose
-from .matching import match_mutual
+from .matching import match_descriptors
 
 
 @dataclass
@@ -49,6 +49,15 @@ class KeyframeView:
     depth: np.ndarray | None = None      # small depth image (metres, 0 = invalid), e.g. 160x120
     depth_intrinsics: Intrinsics | None = None   # intrinsics of ``depth`` at its resolution
     cache: dict = field(default_factory=dict, repr=False, compare=False)   # ICP target, computed once
+
+    def with_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """(indices, descriptors) of the keypoints that have a 3D point, computed once."""
+        hit = self.cache.get("with_points")
+        if hit is None:
+            idx = np.flatnonzero(np.asarray(self.valid, bool))
+            d = self.features.descriptors
+            hit = self.cache["with_points"] = (idx, np.ascontiguousarray(d[idx] if len(idx) < len(d) else d))
+        return hit
 
     def __post_init__(self):
         n = len(self.features)
@@ -80,6 +89,11 @@ class PoseConfig:
     # keypoints and this inlier ratio, the others are not matched (0: always pool every candidate)
     early_inliers: int = 150
     early_ratio: float = 0.5
+    # when at least this share of the query keypoints (and min_depth_points) have depth, only the
+    # keypoints that can give a 3D-3D correspondence are matched: query keypoints with depth against
+    # keyframe keypoints with a 3D point (about 0.7 of the products on kitchen-hard); with fewer than
+    # min_depth_points such matches, all of them again for PnP. Above 1: every keypoint always
+    depth_only_share: float = 0.5
     # 2D-3D fallback
     pnp_reprojection_px: float = 6.0
     pnp_iterations: int = 1000
@@ -127,20 +141,34 @@ class PoseEstimate:
 # --------------------------------------------------------------------------- correspondences
 
 
-def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig, which=None, executor=None):
+def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig, which=None, executor=None,
+                         rows: np.ndarray | None = None):
     """Matches against each candidate (or those numbered in ``which``), pooled: (query index, world
-    point, candidate index) arrays. ``executor``: a worker thread for half of each matching."""
+    point, candidate index) arrays. ``executor``: a worker thread for half of each matching.
+    ``rows``: the query keypoints with depth that take part (``_liftable``), and then only the
+    keyframes' keypoints with a 3D point; None: all of both (matches to keyframe keypoints without
+    a 3D point are dropped after matching)."""
     qi, Xw, ci = [], [], []
     ratio = conf.ratio_binary if query_feats.binary else conf.ratio
+    dq = query_feats.descriptors if rows is None else query_feats.descriptors[rows]
     for c, kf in enumerate(candidates):
         if which is not None and c not in which:
             continue
         if len(kf.features) == 0:
             continue
-        m = match_mutual(query_feats, kf.features, ratio=ratio, executor=executor)
-        if len(m) == 0:
-            continue
-        m = m[np.asarray(kf.valid, bool)[m[:, 1]]]
+        if rows is not None:
+            kidx, dk = kf.with_points()
+            m = match_descriptors(dq, dk, ratio=ratio, executor=executor)
+            if len(m) == 0:
+                continue
+            m[:, 1] = kidx[m[:, 1]]
+        else:
+            m = match_descriptors(dq, kf.features.descriptors, ratio=ratio, executor=executor)
+            if len(m) == 0:
+                continue
+            m = m[np.asarray(kf.valid, bool)[m[:, 1]]]
+        if rows is not None:
+            m[:, 0] = rows[m[:, 0]]
         qi.append(m[:, 0])
         Xw.append(np.asarray(kf.points_w, np.float64)[m[:, 1]])
         ci.append(np.full(len(m), c))
@@ -339,21 +367,38 @@ def _add_ms(timings: dict, key: str, t0: float) -> float:
     return t
 
 
+def _liftable(query_feats, query_depth, intr, conf: PoseConfig) -> np.ndarray | None:
+    """The query keypoints to match (``conf.depth_only_share``): those with depth when they are at
+    least that share of all and ``min_depth_points``; None (all) otherwise."""
+    if conf.depth_only_share > 1.0 or query_depth is None:
+        return None
+    _, ok = lift_keypoints(query_feats.keypoints.astype(np.float64), query_depth, intr)
+    rows = np.flatnonzero(ok)
+    if len(rows) < max(conf.min_depth_points, conf.depth_only_share * len(ok)):
+        return None
+    return rows
+
+
 def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings, scene: DepthQuery,
                   executor=None) -> PoseEstimate:
     t0 = time.perf_counter()
     solved = None
+    rows = _liftable(query_feats, query_depth, intr, conf)
     if conf.early_inliers > 0 and len(cands) >= 2 and query_depth is not None:
         # early exit: the first candidate alone; when it is not enough, its matches are kept and
         # pooled with the others'
-        qi, Xw, ci = pool_correspondences(query_feats, cands, conf, which={0}, executor=executor)
+        qi, Xw, ci = pool_correspondences(query_feats, cands, conf, which={0}, executor=executor, rows=rows)
         t0 = _add_ms(timings, "match", t0)
         solved = _strong_alone(query_feats, query_depth, intr, qi, Xw, conf)
         t0 = _add_ms(timings, "kabsch", t0)
         if solved is None:
-            rest = pool_correspondences(query_feats, cands, conf, which=set(range(1, len(cands))), executor=executor)
+            rest = pool_correspondences(query_feats, cands, conf, which=set(range(1, len(cands))),
+                                        executor=executor, rows=rows)
             qi, Xw, ci = (np.concatenate([a, b]) for a, b in zip((qi, Xw, ci), rest))
     else:
+        qi, Xw, ci = pool_correspondences(query_feats, cands, conf, executor=executor, rows=rows)
+    if rows is not None and solved is None and len(qi) < conf.min_depth_points:
+        # too few 3D-3D matches: every query keypoint, for the 2D-3D (PnP) path
         qi, Xw, ci = pool_correspondences(query_feats, cands, conf, executor=executor)
     t1 = _add_ms(timings, "match", t0)
     n = len(qi)
