@@ -199,21 +199,31 @@ class OnnxModel:
                            "NUM_STREAMS": 1, "ENABLE_CPU_PINNING": False}
         if self.threads:
             self._ov_config["INFERENCE_NUM_THREADS"] = self.threads
-        self._ov_compiled: dict = {}          # input shapes -> (infer request, output ports)
+        self._ov_compiled: dict = {}          # input shapes -> (f32 head request, request, output ports)
 
     def _ov_request(self, feeds: dict):
+        """(head request or None, infer request, output ports) compiled for these input shapes;
+        with the bf16 hint the input normalisation may run first in f32 (``openvino_head``)."""
         key = tuple(sorted((k, tuple(v.shape)) for k, v in feeds.items()))
         hit = self._ov_compiled.get(key)
         if hit is None:
             model = self._ov_model.clone()
+            head = None
             try:
                 model.reshape({k: self._ov.PartialShape(list(v.shape)) for k, v in feeds.items()})
+                if self._ov_config["INFERENCE_PRECISION_HINT"] == "bf16":
+                    from .openvino_head import split_f32_head
+                    parts = split_f32_head(model)
+                    if parts is not None:
+                        f32 = {**self._ov_config, "INFERENCE_PRECISION_HINT": "f32"}
+                        head = self._ov_core.compile_model(parts[0], "CPU", f32).create_infer_request()
+                        model = parts[1]
                 compiled = self._ov_core.compile_model(model, "CPU", self._ov_config)
             except Exception as e:  # noqa: BLE001
                 raise ModelError(f"{self.path}: OpenVINO cannot compile it for input shapes "
                                  f"{dict(key)}: {e}") from e
             # outputs by position: compilation can rename an output (fp16 graphs end in a Convert)
-            hit = (compiled.create_infer_request(), list(compiled.outputs))
+            hit = (head, compiled.create_infer_request(), list(compiled.outputs))
             if len(self._ov_compiled) >= 4:
                 self._ov_compiled.pop(next(iter(self._ov_compiled)))
             self._ov_compiled[key] = hit
@@ -239,14 +249,19 @@ class OnnxModel:
         if self.input_type == "tensor(float16)":
             feeds = {k: np.asarray(v, np.float16) for k, v in feeds.items()}
         if self.backend == "openvino":
-            req, ports = self._ov_request(feeds)
+            head, req, ports = self._ov_request(feeds)
             # Two models run from two threads (the Localizer's parallel stages) deadlocked now and
             # then in OpenVINO's Python input dispatch (both threads stuck in request.get_tensor):
             # the inputs are handed over under one process-wide lock, as tensors sharing the
             # caller's arrays, and the inference itself runs outside it.
+            first = head if head is not None else req
             with _OV_INPUT_LOCK:
                 for k, v in feeds.items():
-                    req.set_tensor(k, self._ov.Tensor(np.ascontiguousarray(v), shared_memory=True))
+                    first.set_tensor(k, self._ov.Tensor(np.ascontiguousarray(v), shared_memory=True))
+            if head is not None:
+                normed = head.infer()[0]
+                with _OV_INPUT_LOCK:
+                    req.set_input_tensor(self._ov.Tensor(normed, shared_memory=True))
             res = req.infer()
             # the request owns its output buffers and reuses them on the next call: copy
             outs = [np.array(res[p]) for p in ports]

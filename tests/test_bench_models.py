@@ -187,6 +187,54 @@ def test_openvino_backend_matches_onnxruntime(net, frame):
         assert all(np.abs(ra[k] - rb[k]).max() < 2e-2 for k in ra)
 
 
+@pytest.mark.skipif(not _has_openvino(), reason="openvino not installed (pip install 'rgbd-reloc[openvino]')")
+def test_bf16_engine_runs_the_input_normalisation_apart_in_f32(frame):
+    """XFeat and global-rgb normalise their grey input with an instance norm (OpenVINO's MVN, ~20x
+    slower in bf16): with the bf16 hint that head is compiled apart in f32, and the outputs come
+    closer to f32 than the uncut graph's (mean deviation of XFeat's heatmap 0.0004-0.0005 against
+    0.0009-0.0010 measured). A graph without such a head, or whose rest reads the input again, is
+    not cut."""
+    import openvino as ov
+    import openvino.opset13 as opset
+    from rgbd_reloc.runtime.openvino_head import split_f32_head
+    core = ov.Core()
+    for net in ("xfeat", "global-rgb"):
+        path = default_model_path(net)
+        bf = OnnxModel(path, threads=2, backend="openvino-bf16")
+        f32 = OnnxModel(path, threads=2, backend="openvino")
+        x = _input(net, f32, frame)
+        ra, rb = f32.run(x), bf.run(x)
+        head, req, _ = next(iter(bf._ov_compiled.values()))
+        assert head is not None, net
+        assert next(iter(f32._ov_compiled.values()))[0] is None      # f32: one graph
+        m = core.read_model(str(path))
+        m.reshape({m.inputs[0].get_any_name(): list(x.shape)})
+        h, t = split_f32_head(m)
+        kinds = [op.get_type_name() for op in h.get_ordered_ops()]
+        assert "MVN" in kinds and "Convolution" not in kinds
+        assert [o.get_partial_shape() for o in t.outputs] == [o.get_partial_shape() for o in m.outputs]
+        assert len(m.get_ordered_ops()) > len(t.get_ordered_ops())      # the model itself is untouched
+        for k in ra:
+            assert rb[k].shape == ra[k].shape
+            assert np.abs(ra[k] - rb[k]).mean() < 0.004, (net, k)
+        if net == "xfeat" and "BF16" in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+            uncut = core.compile_model(m, "CPU", {"INFERENCE_PRECISION_HINT": "bf16"}).create_infer_request()
+            ru = uncut.infer({0: x})
+            heat = f32.output_names.index("keypoint_prob")
+            cut_dev = np.abs(rb["keypoint_prob"] - ra["keypoint_prob"]).mean()
+            assert cut_dev < 0.8 * np.abs(ru[heat] - ra["keypoint_prob"]).mean()
+    # no MVN before the first convolution, and a rest that reads the input again: no cut
+    p = opset.parameter([1, 1, 32, 32], np.float32)
+    w = opset.constant(np.ones((4, 1, 3, 3), np.float32))
+    conv = opset.convolution(p, w, [1, 1], [1, 1], [1, 1], [1, 1])
+    assert split_f32_head(ov.Model([conv.output(0)], [p])) is None
+    p = opset.parameter([1, 1, 32, 32], np.float32)
+    norm = opset.mvn(p, opset.constant(np.array([2, 3], np.int64)), True, 1e-5, "inside_sqrt")
+    conv = opset.convolution(norm, w, [1, 1], [1, 1], [1, 1], [1, 1])
+    again = opset.add(conv, opset.reduce_mean(p, opset.constant(np.array([1, 2, 3], np.int64)), True))
+    assert split_f32_head(ov.Model([again.output(0)], [p])) is None
+
+
 def test_openvino_backend_errors_are_clear(tmp_path):
     with pytest.raises(ModelError, match="unknown backend"):
         OnnxModel(default_model_path("global-depth"), backend="tensorrt")
