@@ -92,6 +92,25 @@ def test_no_depth_falls_back_and_empty_depth_is_not_a_crash(kitchen, localizer):
     assert r0.status in ("ok", "not_localized")
 
 
+def test_non_finite_and_negative_depth_count_as_no_measurement(kitchen, localizer):
+    """NaN, negative and infinite depth is 0 (invalid) for every stage; the caller's array is left
+    as it was, and depth with no valid pixel is no depth."""
+    src, _ = kitchen
+    q = src[QUERY_IDX[5]]
+    d = q.depth()
+    bad = d.copy()
+    bad[0, :6] = [np.nan, -1.0, np.inf, -np.inf, 2.0, -0.0]
+    before = bad.copy()
+    got = localizer._depth_in(bad, q.intrinsics)
+    assert got.dtype == np.float32 and got[0, :6].tolist() == [0.0, 0.0, 0.0, 0.0, 2.0, 0.0]
+    np.testing.assert_array_equal(got[1:], d[1:])
+    np.testing.assert_array_equal(bad, before)                     # not written into
+    assert localizer._depth_in(np.full_like(d, np.nan), q.intrinsics) is None
+    assert localizer._depth_in(-np.ones_like(d), q.intrinsics) is None
+    r = localizer.localize(q.color(), bad, q.intrinsics)
+    assert r.ok and _ok(r, q.pose, 0.05, 5.0), (r.status, r.reason)
+
+
 def test_same_answer_from_another_thread(kitchen, localizer):
     src, _ = kitchen
     q = src[QUERY_IDX[2]]
