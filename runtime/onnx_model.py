@@ -35,8 +35,9 @@ def resolve_engine(engine: str = "auto") -> str:
     """The engine an engine name stands for. ``auto``: OpenVINO when the package is installed (the
     ``openvino`` extra; the same files), computing in bf16 where the CPU does so natively
     (``openvino-bf16``: OpenVINO's own default there) and in f32 elsewhere; onnxruntime without
-    OpenVINO. On this project's Xeon (AMX): end to end 56.0 ms with openvino-bf16, 68.8 ms with
-    openvino f32, with the same full success on every kitchen protocol (BENCHMARKS.md)."""
+    OpenVINO. On this project's Xeon (AMX): end to end 44.0 ms with openvino-bf16, 57.3 ms with
+    openvino f32 (one run), the same full success on every kitchen protocol but one -nocolor query
+    (85 against 86 %; BENCHMARKS.md)."""
     if engine == "auto":
         import importlib.util
         if importlib.util.find_spec("openvino") is None:

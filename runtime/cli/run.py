@@ -264,9 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--engine", choices=list(ENGINES), default="auto",
                     help="what runs the ONNX models: auto (default: OpenVINO's CPU runtime when the openvino extra "
                          "is installed, in bf16 where the CPU computes bf16 natively, else onnxruntime), onnxruntime, "
-                         "openvino (the same files in f32; XFeat 18.7 against 30.0 ms for onnxruntime at two threads "
-                         "on this project's Xeon), or openvino-bf16 (end to end 56.0 against 68.8 ms for openvino "
-                         "there, the same full success; BENCHMARKS.md)")
+                         "openvino (the same files in f32; XFeat's network 20.3 against 36.2 ms for onnxruntime at two "
+                         "threads on this project's Xeon), or openvino-bf16 (end to end 44.0 against 57.3 ms for "
+                         "openvino there, the same full success but for one -nocolor query; BENCHMARKS.md)")
     ap.add_argument("--refine", choices=["none", "pnp", "icp", "pnp+icp"], default=None,
                     help="pose refinement after RANSAC (default: the pose stage's, PoseConfig.refine)")
     ap.add_argument("--diversity", default=",".join(f"{x:g}" for x in DIVERSITY), metavar="METRES,DEGREES|none",
