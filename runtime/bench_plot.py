@@ -115,7 +115,8 @@ def plot_latency(rows: list[dict], path) -> None:
 
 def plot_scale(rows: list[dict], path) -> None:
     series: dict[str, list] = {}
-    for r in rows:
-        series.setdefault(r["backend"], []).append((r["keyframes"], r["query_ms_median"]))
+    for r in rows:   # rows of an IVF sweep (``nprobe``, ``rerank``) are a series per setting
+        key = r["backend"] if "nprobe" not in r else f"{r['backend']} {r['nprobe']}:{r['rerank']}"
+        series.setdefault(key, []).append((r["keyframes"], r["query_ms_median"]))
     line_chart(series, path, "Retrieval time per query against map size", "keyframes",
                "ms per query (median)")

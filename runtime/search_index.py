@@ -6,7 +6,9 @@ product, but on L2-normalised descriptors its two terms are monotone in ``q_rgb.
 and search it with the query ``[alpha*q_rgb, (1-alpha)*q_depth]`` (inner product), which a
 per-query alpha needs no re-indexing for; the ``rerank`` best candidates are then re-ranked with
 the exact Net-AF distance. Below ``FAISS_MIN_KEYFRAMES`` keyframes the exact NumPy search is as fast
-and is used; above it FAISS is used when installed (the ``faiss`` extra).
+and is used; above it FAISS is used when installed (the ``faiss`` extra): IVF, or IVF-PQ (codes of
+``PQ_BYTES`` per keyframe, 64 lists probed, 1024 candidates re-ranked) once float32 copies of the descriptors would
+pass ``PQ_ABOVE_BYTES``; the map's own (memory-mapped, possibly float16) rows serve the re-rank.
 """
 from __future__ import annotations
 
@@ -14,9 +16,15 @@ import numpy as np
 
 from .retrieval import fused_distances, topk
 
-# Measured with `reloc-bench scale` (BENCHMARKS.md): below this, NumPy brute force is as fast.
-FAISS_MIN_KEYFRAMES = 20_000
-BACKENDS = ("auto", "numpy", "faiss-flat", "faiss-ivf", "faiss-hnsw")
+# Measured with `reloc-bench scale` at the hybrid pair's 4096 + 768 dimensions (BENCHMARKS.md): exact
+# NumPy search 0.56 ms at 1k keyframes, 7.3 ms at 10k (IVF 0.68 and 1.5 ms); from here on FAISS.
+FAISS_MIN_KEYFRAMES = 5_000
+BACKENDS = ("auto", "numpy", "faiss-flat", "faiss-ivf", "faiss-ivfpq", "faiss-hnsw")
+# Above this many bytes of float32 descriptors (both branches) ``auto`` compresses the index:
+# IVF-PQ codes of PQ_BYTES per keyframe instead of IVF's own float32 copy of every descriptor, which
+# at 1M keyframes of the hybrid pair's 4096 + 768 dimensions would be 19.5 GB (BENCHMARKS.md).
+PQ_ABOVE_BYTES = 2 << 30
+PQ_BYTES = 64
 
 
 def have_faiss() -> bool:
@@ -31,22 +39,31 @@ class FusedIndex:
     """Top-k keyframes by Net-AF distance over (N, D_rgb) and (N, D_depth) L2-normalised matrices."""
 
     def __init__(self, map_rgb: np.ndarray, map_depth: np.ndarray, backend: str = "auto",
-                 rerank: int = 64, nlist: int | None = None, nprobe: int = 16, hnsw_m: int = 32,
+                 rerank: int | None = None, nlist: int | None = None, nprobe: int | None = None, hnsw_m: int = 32,
                  ef_search: int = 128, seed: int = 0, threads: int | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"unknown search backend {backend!r}; one of {', '.join(BACKENDS)}")
-        # The exact backend multiplies float32 matrices; the FAISS backends keep their own float32
-        # copy and re-rank a few rows from these, which may then be float16 (half the memory).
-        keep = np.float32 if backend in ("auto", "numpy") else None
+        if len(map_rgb) != len(map_depth):
+            raise ValueError("RGB and depth descriptor matrices have different numbers of keyframes")
+        n = len(map_rgb)
+        if backend == "auto":
+            backend = "numpy"
+            if n >= FAISS_MIN_KEYFRAMES and have_faiss():
+                dims = np.shape(map_rgb)[1] + np.shape(map_depth)[1]
+                backend = "faiss-ivfpq" if 4 * n * dims > PQ_ABOVE_BYTES else "faiss-ivf"
+        # The exact backend multiplies float32 matrices; the FAISS backends keep their own copy (or
+        # codes) and re-rank a few rows from these, which may then be float16 (half the memory).
+        keep = np.float32 if backend == "numpy" else None
         self.map_rgb = np.ascontiguousarray(map_rgb, dtype=keep)
         self.map_depth = np.ascontiguousarray(map_depth, dtype=keep)
-        if len(self.map_rgb) != len(self.map_depth):
-            raise ValueError("RGB and depth descriptor matrices have different numbers of keyframes")
-        n = len(self.map_rgb)
-        if backend == "auto":
-            backend = "faiss-ivf" if n >= FAISS_MIN_KEYFRAMES and have_faiss() else "numpy"
         self.backend = backend
-        self.rerank = int(rerank)
+        # Compressed codes rank coarser: more lists probed and more candidates re-ranked exactly. At
+        # 1M keyframes of 4096 + 768 dims (reloc-bench scale --ivf-settings) IVF-PQ's recall@5 against
+        # exact search was 0.746 at 16 lists / 256 candidates (6.5 ms), 0.92 at 32 / 512 (8.8 ms),
+        # 0.996 at 64 / 1024 (18.7 ms), 1.0 at 128 / 2048 (42.4 ms).
+        pq = backend == "faiss-ivfpq"
+        self.rerank = int(rerank if rerank is not None else (1024 if pq else 64))
+        nprobe = int(nprobe if nprobe is not None else (64 if pq else 16))
         self._index = None
         if backend != "numpy":
             self._index = _build_faiss(self.map_rgb, self.map_depth, backend, nlist, nprobe,
@@ -54,6 +71,21 @@ class FusedIndex:
 
     def __len__(self) -> int:
         return len(self.map_rgb)
+
+    @property
+    def nprobe(self) -> int | None:
+        """Inverted lists probed per query (IVF backends; None otherwise)."""
+        return int(self._index.nprobe) if self._index is not None and hasattr(self._index, "nprobe") else None
+
+    def set_search(self, nprobe: int | None = None, rerank: int | None = None) -> None:
+        """Change how many inverted lists a query probes (IVF backends) and how many candidates are
+        re-ranked exactly, without rebuilding the index."""
+        if nprobe is not None:
+            if self.nprobe is None:
+                raise ValueError(f"backend {self.backend!r} has no inverted lists to probe")
+            self._index.nprobe = int(min(int(nprobe), self._index.nlist))
+        if rerank is not None:
+            self.rerank = int(rerank)
 
     def search(self, q_rgb: np.ndarray, q_depth: np.ndarray, alpha, k: int = 5) -> tuple[np.ndarray, np.ndarray]:
         """(distances, indices) of the k nearest keyframes, nearest first; rows for a batch of queries."""
@@ -108,7 +140,13 @@ def _build_faiss(map_rgb, map_depth, backend: str, nlist, nprobe, hnsw_m, ef_sea
         # 4 sqrt(n) lists, at most 1024: k-means training and assignment stay within a minute at 1M on 2 cores.
         nlist = int(nlist or max(16, min(1024, round(4 * np.sqrt(n)))))
         quantizer = faiss.IndexFlatIP(d)
-        index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_INNER_PRODUCT)
+        if backend == "faiss-ivfpq":
+            # PQ_BYTES sub-quantizers of 8 bits (the largest count up to it that divides d); the
+            # candidates it returns are re-ranked exactly from the map's own descriptors
+            m = max(c for c in range(1, PQ_BYTES + 1) if d % c == 0)
+            index = faiss.IndexIVFPQ(quantizer, d, nlist, m, 8, faiss.METRIC_INNER_PRODUCT)
+        else:
+            index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_INNER_PRODUCT)
         rng = np.random.default_rng(seed)
         pick = np.sort(rng.choice(n, size=min(n, 40 * nlist), replace=False))
         train = np.hstack([map_rgb[pick], map_depth[pick]]).astype(np.float32)

@@ -30,7 +30,7 @@ from pathlib import Path
 def markdown_table(rows: list[dict]) -> str:
     if not rows:
         return "(no rows)"
-    cols = list(rows[0])
+    cols = list(dict.fromkeys(c for r in rows for c in r))     # every row's columns, first seen first
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     out += ["| " + " | ".join(str(r.get(c, "")) for c in cols) + " |" for r in rows]
     return "\n".join(out)
@@ -39,7 +39,9 @@ def markdown_table(rows: list[dict]) -> str:
 def cmd_scale(a) -> int:
     from ..bench_scale import bench_scale
     sizes = tuple(int(s) for s in a.sizes.split(","))
-    rows = bench_scale(sizes=sizes, dim=a.dim, queries=a.queries, backends=tuple(a.backends.split(",")),
+    dim = tuple(int(x) for x in a.dim.split(","))
+    ivf = [tuple(int(v) for v in x.split(":")) for x in a.ivf_settings.split(",")] if a.ivf_settings else None
+    rows = bench_scale(sizes=sizes, dim=dim[0] if len(dim) == 1 else dim, queries=a.queries, ivf_settings=ivf, backends=tuple(a.backends.split(",")),
                        hnsw_max=a.hnsw_max, threads=a.threads, log=lambda s: print(s, file=sys.stderr))
     print(markdown_table(rows))
     if a.json:
@@ -111,10 +113,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("scale", help="retrieval time and memory against map size (synthetic descriptors)")
     p.add_argument("--sizes", default="1000,10000,100000,1000000", help="map sizes in keyframes, comma-separated")
-    p.add_argument("--dim", type=int, default=512, help="descriptor size of each branch (default 512)")
+    p.add_argument("--dim", default="4096,768",
+                   help="descriptor sizes: RGB,DEPTH, or one size for both (default 4096,768: the hybrid pair's "
+                        "NetVLAD RGB branch and depth thumbnail)")
     p.add_argument("--queries", type=int, default=100, help="queries per size, searched one at a time")
-    p.add_argument("--backends", default="numpy,faiss-flat,faiss-ivf,faiss-hnsw")
+    p.add_argument("--backends", default="numpy,faiss-flat,faiss-ivf,faiss-ivfpq,faiss-hnsw",
+                   help="search backends compared (maps too large for float32 are held in float16 and only "
+                        "faiss-ivfpq, which keeps compressed codes, runs on them)")
     p.add_argument("--hnsw-max", type=int, default=1_000_000, help="skip HNSW above this size (slow to build)")
+    p.add_argument("--ivf-settings", default=None, metavar="NPROBE:RERANK,...",
+                   help="for the IVF backends, one row per setting of lists probed and candidates re-ranked "
+                        "(e.g. 16:256,64:1024; default: the index's own)")
     p.add_argument("--threads", type=int, default=None, help="FAISS threads (default: all cores)")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     p.add_argument("--plot", default=None, help="write a PNG plot of query time against map size here")
