@@ -280,6 +280,13 @@ class DepthQuery:
                 self.points(s)
         return self
 
+    @cached_property
+    def usable(self) -> bool:
+        """Whether ICP can run at all: the query has a valid depth pixel and a candidate has depth
+        (computed once: refinement, depth check and the depth-only fallback all ask)."""
+        return (self.depth is not None and bool((np.asarray(self.depth) > 0).any())
+                and any(has_depth(c) for c in self.candidates))
+
     def points(self, stride: int) -> np.ndarray:
         """``query_points`` of the query depth at this stride (computed once)."""
         s = int(stride)

@@ -34,7 +34,7 @@ import numpy as np
 from .camera import Intrinsics
 from .features import Features
 from .geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
-from .icp import DepthQuery, IcpConfig, depth_evidence, has_depth, localize_depth, refine_joint, refine_pose
+from .icp import DepthQuery, IcpConfig, depth_evidence, localize_depth, refine_joint, refine_pose
 from .matching import match_descriptors
 
 
@@ -156,19 +156,14 @@ def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig, wh
             continue
         if len(kf.features) == 0:
             continue
-        if rows is not None:
-            kidx, dk = kf.with_points()
-            m = match_descriptors(dq, dk, ratio=ratio, executor=executor)
-            if len(m) == 0:
-                continue
-            m[:, 1] = kidx[m[:, 1]]
-        else:
-            m = match_descriptors(dq, kf.features.descriptors, ratio=ratio, executor=executor)
-            if len(m) == 0:
-                continue
+        kidx, dk = kf.with_points() if rows is not None else (None, kf.features.descriptors)
+        m = match_descriptors(dq, dk, ratio=ratio, executor=executor)
+        if len(m) == 0:
+            continue
+        if rows is None:
             m = m[np.asarray(kf.valid, bool)[m[:, 1]]]
-        if rows is not None:
-            m[:, 0] = rows[m[:, 0]]
+        else:
+            m[:, 0], m[:, 1] = rows[m[:, 0]], kidx[m[:, 1]]
         qi.append(m[:, 0])
         Xw.append(np.asarray(kf.points_w, np.float64)[m[:, 1]])
         ci.append(np.full(len(m), c))
@@ -295,7 +290,7 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
         est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings, scene, executor)
         if est.ok:
             return est
-    if conf.method in ("auto", "icp") and _icp_possible(query_depth, cands):
+    if conf.method in ("auto", "icp") and scene.usable:
         t0 = time.perf_counter()
         init = None
         if est is not None and est.T_attempt is not None and est.inliers >= conf.icp.min_feature_inliers_as_seed:
@@ -318,24 +313,20 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
             why = "no local features in the query"
         else:
             why = "no usable method"
-        if conf.method != "features" and not _icp_possible(query_depth, cands):
+        if conf.method != "features" and not scene.usable:
             why += " and no depth for depth-only ICP"
         return PoseEstimate(False, None, reason=why, timings=timings)
     return est
 
 
-def _icp_possible(query_depth, cands) -> bool:
-    return (query_depth is not None and bool((query_depth > 0).any())
-            and any(has_depth(c) for c in cands))
-
-
-def _solve(query_feats, query_depth, intr, qi, Xw, conf: PoseConfig):
-    """(T, inlier mask over the correspondences, rmse, method, query pixels) from pooled matches."""
+def _solve(query_feats, lifted, intr, qi, Xw, conf: PoseConfig):
+    """(T, inlier mask over the correspondences, rmse, method, query pixels) from pooled matches.
+    ``lifted``: ``lift_keypoints`` of every query keypoint (None without query depth)."""
     n = len(qi)
     uv = query_feats.keypoints[qi].astype(np.float64)
     use_3d = False
-    if query_depth is not None:
-        Pq, vq = lift_keypoints(uv, query_depth, intr)
+    if lifted is not None:
+        Pq, vq = lifted[0][qi], lifted[1][qi]
         use_3d = int(vq.sum()) >= conf.min_depth_points
     if use_3d:
         T, inl_sub, rmse = _solve_kabsch(Pq[vq], Xw[vq], conf)
@@ -347,11 +338,11 @@ def _solve(query_feats, query_depth, intr, qi, Xw, conf: PoseConfig):
     return T, inl, rmse, "pnp", uv
 
 
-def _strong_alone(query_feats, query_depth, intr, qi, Xw, conf: PoseConfig):
+def _strong_alone(query_feats, lifted, intr, qi, Xw, conf: PoseConfig):
     """The 3D-3D solution of the first candidate's matches when it passes the early-exit bar, else None."""
     if len(qi) < max(conf.min_correspondences, conf.early_inliers):
         return None
-    T, inl, rmse, method, uv = _solve(query_feats, query_depth, intr, qi, Xw, conf)
+    T, inl, rmse, method, uv = _solve(query_feats, lifted, intr, qi, Xw, conf)
     if T is None or method != "kabsch":
         return None
     uniq = len(np.unique(qi[inl]))
@@ -367,12 +358,12 @@ def _add_ms(timings: dict, key: str, t0: float) -> float:
     return t
 
 
-def _liftable(query_feats, query_depth, intr, conf: PoseConfig) -> np.ndarray | None:
+def _liftable(lifted, conf: PoseConfig) -> np.ndarray | None:
     """The query keypoints to match (``conf.depth_only_share``): those with depth when they are at
     least that share of all and ``min_depth_points``; None (all) otherwise."""
-    if conf.depth_only_share > 1.0 or query_depth is None:
+    if conf.depth_only_share > 1.0 or lifted is None:
         return None
-    _, ok = lift_keypoints(query_feats.keypoints.astype(np.float64), query_depth, intr)
+    ok = lifted[1]
     rows = np.flatnonzero(ok)
     if len(rows) < max(conf.min_depth_points, conf.depth_only_share * len(ok)):
         return None
@@ -383,13 +374,16 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
                   executor=None) -> PoseEstimate:
     t0 = time.perf_counter()
     solved = None
-    rows = _liftable(query_feats, query_depth, intr, conf)
+    # every query keypoint lifted once: the matching's choice, the solvers and the gate index it
+    lifted = (None if query_depth is None else
+              lift_keypoints(query_feats.keypoints.astype(np.float64), query_depth, intr))
+    rows = _liftable(lifted, conf)
     if conf.early_inliers > 0 and len(cands) >= 2 and query_depth is not None:
         # early exit: the first candidate alone; when it is not enough, its matches are kept and
         # pooled with the others'
         qi, Xw, ci = pool_correspondences(query_feats, cands, conf, which={0}, executor=executor, rows=rows)
         t0 = _add_ms(timings, "match", t0)
-        solved = _strong_alone(query_feats, query_depth, intr, qi, Xw, conf)
+        solved = _strong_alone(query_feats, lifted, intr, qi, Xw, conf)
         t0 = _add_ms(timings, "kabsch", t0)
         if solved is None:
             rest = pool_correspondences(query_feats, cands, conf, which=set(range(1, len(cands))),
@@ -406,7 +400,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if n < conf.min_correspondences:
         return PoseEstimate(False, None, reason=f"too few matches ({n} < {conf.min_correspondences})",
                             method="kabsch" if query_depth is not None else "pnp", **base)
-    T, inl, rmse, method, uv = solved if solved is not None else _solve(query_feats, query_depth, intr, qi, Xw, conf)
+    T, inl, rmse, method, uv = solved if solved is not None else _solve(query_feats, lifted, intr, qi, Xw, conf)
     t2 = _add_ms(timings, method, t1)
     if T is None:
         return PoseEstimate(False, None, reason="no consistent pose (RANSAC found no inlier set)",
@@ -414,11 +408,11 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if "pnp" in conf.refine and inl.sum() >= 6:
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
     refined = {}
-    if ("icp" in conf.refine or "joint" in conf.refine) and method == "kabsch" and _icp_possible(query_depth, cands):
+    if ("icp" in conf.refine or "joint" in conf.refine) and method == "kabsch" and scene.usable:
         rs = scene if conf.refine_targets == "all" else scene.subset(np.unique(ci[inl]))
         rc = rs.candidates
         if "joint" in conf.refine:
-            Pq_in, _ = lift_keypoints(uv[inl], query_depth, intr)
+            Pq_in = lifted[0][qi[inl]]
             r = refine_joint(query_depth, intr, rc, T, Pq_in, Xw[inl], conf.icp, scene=rs)
         else:
             r = refine_pose(query_depth, intr, rc, T, conf.icp, scene=rs)
@@ -431,19 +425,18 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
                 refined["icp_refined"] = 1
     if conf.refine:
         timings["refine"] = (time.perf_counter() - t2) * 1e3
-    est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf, base, scene)
+    est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene)
     est.details.update(refined)
     est.details["early_exit"] = int(solved is not None)
     return est
 
 
-def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: PoseConfig, base,
+def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf: PoseConfig, base,
           scene: DepthQuery) -> PoseEstimate:
     uniq = int(len(np.unique(qi[inl])))
     ratio = uniq / max(len(np.unique(qi)), 1)
     if method == "kabsch":
-        Pq, _ = lift_keypoints(uv[inl], query_depth, intr)
-        spread = inlier_spread(Pq)
+        spread = inlier_spread(lifted[0][qi[inl]])
     else:
         spread = inlier_spread(transform(inv_se3(T), Xw[inl]))
     support_idx, counts = np.unique(ci[inl], return_counts=True)
@@ -452,7 +445,7 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, cands, conf: 
     confidence = confidence_from_evidence(uniq, ratio, spread, conf)
     details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf}
     dev = None
-    if conf.depth_check and method == "kabsch" and _icp_possible(query_depth, cands):
+    if conf.depth_check and method == "kabsch" and scene.usable:
         t0 = time.perf_counter()
         dev = depth_evidence(query_depth, intr, cands, T, conf.icp, scene=scene)
         base["timings"]["depth_check"] = (time.perf_counter() - t0) * 1e3
