@@ -65,19 +65,38 @@ def test_depth_agrees_with_poses_at_640x480(scene640):
     assert np.percentile(res, 90) < 1e-3
 
 
-def test_written_frames_agree_with_their_poses(tmp_path):
-    """The same check through the files: millimetre PNG depth and poses.txt read by open_frames."""
-    dirs = render_scene(tmp_path / "s", seed=4, conf="test", map_frames=40, query_frames=4)
+@pytest.mark.parametrize("scale", [1.0, 0.25, 2.0])
+def test_written_frames_agree_with_their_poses(tmp_path, scale):
+    """The same check through the files: millimetre PNG depth and poses.txt read by open_frames,
+    for the room as it is, as a desk (scale 0.25) and as a hall (scale 2)."""
+    dirs = render_scene(tmp_path / "s", seed=4, conf="test", map_frames=40, query_frames=4, scale=scale)
     m, q = open_frames(dirs["map"]), open_frames(dirs["query"])
     for fi, fj in ((m[3], m[4]), (m[10], m[12]), (q[1], min(m, key=lambda f: np.linalg.norm(
-            f.pose[:3, 3] - q[1].pose[:3, 3]) + g.rotation_error_deg(f.pose, q[1].pose) / 30))):
+            f.pose[:3, 3] - q[1].pose[:3, 3]) / scale + g.rotation_error_deg(f.pose, q[1].pose) / 30))):
         di, dj = fi.depth(), fj.depth()
         P = g.backproject_depth(di, m.intrinsics).reshape(-1, 3)[di.reshape(-1) > 0]
         Q = g.transform(g.inv_se3(fj.pose) @ fi.pose, P)
-        Q = Q[Q[:, 2] > 0.1]
+        Q = Q[Q[:, 2] > 0.1 * scale]
         z, ok = g.sample_depth(dj, g.project(Q, m.intrinsics))
         assert ok.mean() > 0.3
-        assert np.median(np.abs(z[ok] - Q[ok, 2])) < 0.005
+        assert np.median(np.abs(z[ok] - Q[ok, 2])) < 0.005 * max(scale, 0.5)
+
+
+def test_scaled_scene_is_the_room_scaled():
+    """scale s: the same images, depth times s, translations times s, rotations unchanged."""
+    base = build_scene(2, "test", map_frames=6, query_frames=3, query_kinds=("fast",))
+    for s in (0.25, 2.0):
+        sc = build_scene(2, "test", map_frames=6, query_frames=3, query_kinds=("fast",), scale=s)
+        for name in ("map", "query", "query-fast"):
+            Pb, Ps = base.poses(name), sc.poses(name)
+            assert np.allclose(Ps[:, :3, :3], Pb[:, :3, :3], atol=1e-12)
+            assert np.allclose(Ps[:, :3, 3], s * Pb[:, :3, 3], atol=1e-9)
+            assert np.array_equal(sc.times(name), base.times(name))
+            for i in (0, 2):
+                cb, db, _ = base.frame(name, i)
+                cs, ds, _ = sc.frame(name, i)
+                assert np.array_equal(cs, cb)
+                assert np.allclose(ds, s * db, rtol=1e-6, atol=0)
 
 
 def test_fronto_parallel_wall_depth_is_exact(scene):
@@ -208,6 +227,29 @@ def test_axial_noise_grows_with_z_squared(clean):
     assert checked >= 3
     near, far = conf.sigma(1.0), conf.sigma(3.0)
     assert far / near > 3                     # 3 m is much noisier than 1 m
+
+
+def test_scaled_sensor_is_the_sensor_scaled_with_the_room(clean):
+    """DepthNoise.scaled(s) does at s z what DepthNoise does at z: sigma_s(z) = s sigma(z / s), the
+    ranges times s, the disparity lattice 1/s as fine; the same draws give s times the depth."""
+    out = clean[0]
+    base = DepthNoise(min_range=0.5, max_range=4.0, dropout=0.01)
+    z = np.linspace(0.5, 6.0, 12)
+    for s in (0.25, 2.0):
+        sc = base.scaled(s)
+        assert np.allclose(sc.sigma(s * z), s * base.sigma(z))
+        assert (sc.min_range, sc.max_range) == pytest.approx((0.5 * s, 4.0 * s))
+        assert sc.inv_depth_step == pytest.approx(base.inv_depth_step / s)
+        assert (sc.edge_jump, sc.edge_px, sc.edge_drop, sc.grazing_cos, sc.dropout) == \
+            (base.edge_jump, base.edge_px, base.edge_drop, base.grazing_cos, base.dropout)
+        a = apply_depth_noise(out.depth, out.cos_incidence, np.random.default_rng(3), base)
+        b = apply_depth_noise(out.depth * np.float32(s), out.cos_incidence, np.random.default_rng(3), sc)
+        both = (a > 0) & (b > 0)
+        assert np.mean((a > 0) == (b > 0)) > 0.999                  # the same holes
+        rel = np.abs(b[both] - s * a[both]) / (s * a[both])
+        assert np.mean(rel < 1e-4) > 0.99                            # the same depth, times s
+    with pytest.raises(ValueError, match="positive"):
+        base.scaled(0)
 
 
 def test_holes_ranges_and_quantisation(clean):

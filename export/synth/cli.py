@@ -2,6 +2,8 @@
 
   reloc-synth scene OUT [--seed N] [--conf default|train|demo|test]   map + query walks of one room
   reloc-synth scenes OUT --seeds 0-9                                  one room per seed, OUT/seed-000 ...
+  reloc-synth suite OUT [--size ci|full] [--seed N]   the generalization suite: desk, room and hall
+                                    scales x loop, fast and rotation queries (+ the TUM sample)
   reloc-synth demo [OUT]            regenerate the embedded demo scene (runtime/demo/scene)
   reloc-synth figure OUT.png        the README picture (frames, depth, illumination-modified versions)
   reloc-synth bench                 render speed at 640x480 on one core (frames/s, wall and CPU time)
@@ -61,6 +63,19 @@ def cmd_scenes(a) -> int:
     for s in _seeds(a.seeds):
         render_scene(Path(a.out) / f"seed-{s:03d}", seed=s, conf=a.conf, progress=progress, **_overrides(a))
         print(f"seed {s}: {Path(a.out) / f'seed-{s:03d}'}")
+    return 0
+
+
+def cmd_suite(a) -> int:
+    from .suite import SUITE_SEED, render_suite
+    tum = {"auto": "auto", "none": None}.get(a.tum, a.tum)
+    info = render_suite(a.out, size=a.size, seed=SUITE_SEED if a.seed is None else a.seed,
+                        scales=a.scales.split(",") if a.scales else None, walks=a.walks.split(","), tum=tum,
+                        progress=progress, log=lambda m: print(m, file=sys.stderr))
+    for p in info["protocols"]:
+        print(f"{p['name']:16s} map {p['map']:14s} query {p['query']}")
+    print(f"{len(info['protocols'])} protocols in {Path(a.out) / 'suite.json'}; "
+          f"run them with reloc-bench suite {a.out}")
     return 0
 
 
@@ -141,6 +156,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default="0-4", help="e.g. 0-9 or 1,3,5 (default 0-4)")
     scene_opts(p)
     p.set_defaults(fn=cmd_scenes)
+    p = sub.add_parser("suite", help="the generalization suite: one room at three scales, three kinds of query walk")
+    p.add_argument("out")
+    p.add_argument("--size", default="full", choices=["full", "ci"],
+                   help="full: 640x480, 120 map frames and 60 queries per walk; ci: 320x240, 30 and 8 (for tests)")
+    p.add_argument("--seed", type=int, default=None, help="room seed (default: the suite's room)")
+    p.add_argument("--scales", default=None, help="subset of desk,room,hall (default: all)")
+    p.add_argument("--walks", default="loop,fast,rotation", help="query walks (default %(default)s)")
+    p.add_argument("--tum", default="auto",
+                   help="TUM folder split into the tum-rpy protocol: auto (../shared/data/tum-fr1-rpy-30 or "
+                        "$RELOC_SHARED when it is there), none, or a path")
+    p.set_defaults(fn=cmd_suite)
     p = sub.add_parser("demo", help="regenerate the embedded demo scene")
     p.add_argument("out", nargs="?", help="default: runtime/demo/scene in this source tree")
     p.add_argument("--seed", type=int, default=DEMO_SEED)

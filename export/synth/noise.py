@@ -11,7 +11,7 @@ of the scene during the exposure.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -33,6 +33,21 @@ class DepthNoise:
 
     def sigma(self, z: np.ndarray) -> np.ndarray:
         return self.sigma_a + self.sigma_b * (np.asarray(z) - self.sigma_z0) ** 2
+
+    def scaled(self, s: float) -> "DepthNoise":
+        """This sensor scaled with a room scaled by ``s``: what it does at z, the result does at s z.
+
+        A hall twice the kitchen's size seen by a Kinect would lose its far half past 5 m; the
+        scaled model is a longer-range sensor whose errors relative to the room are the kitchen's:
+        sigma_s(z) = s sigma(z / s), ranges times s, the disparity lattice 1/s as fine (steps in
+        z times s at the scaled depth). Edge, grazing and dropout parameters are relative already.
+        """
+        s = float(s)
+        if not s > 0:
+            raise ValueError(f"a sensor scale must be positive, got {s}")
+        return replace(self, sigma_a=self.sigma_a * s, sigma_b=self.sigma_b / s, sigma_z0=self.sigma_z0 * s,
+                       min_range=self.min_range * s, max_range=self.max_range * s,
+                       inv_depth_step=self.inv_depth_step / s)
 
 
 def depth_edges(depth: np.ndarray, jump: float, width: int = 1) -> np.ndarray:

@@ -4,11 +4,18 @@ One seed fixes everything: the room (``room.make_room``), the map path and the q
 (``trajectory``), and the sensor noise of every frame (one generator per frame, so an interrupted
 run resumes to the same files). Output::
 
-    out_dir/scene.json      seed, configuration, room description, path parameters
+    out_dir/scene.json      seed, configuration, room description, path parameters (unscaled room)
     out_dir/map/            native frame directory with poses.txt (the mapping walk)
     out_dir/query/          the first query walk (query2/, query3/ ... for more)
+    out_dir/query-fast/     hand-held walks of the kinds in ``query_kinds`` (loop, fast, rotation)
 
 Named configurations (``CONFS``) are data; any field can be overridden by keyword.
+
+``scale`` makes the room, its furniture and every walk ``scale`` times as large. It is rendered as
+the unscaled room seen from poses whose translations are divided by ``scale``, the rendered depth
+multiplied by ``scale`` before the sensor model: for a pinhole camera exactly the same images, and
+the same per-pixel texture detail at every scale. Poses and depth are written in the scaled world.
+The sensor model is not scaled with it (``DepthNoise.scaled`` gives one that is).
 """
 from __future__ import annotations
 
@@ -26,10 +33,12 @@ from rgbd_reloc.runtime.frames import FrameWriter, open_frames
 
 from .noise import DepthNoise, NoiseBank, add_color_noise, apply_depth_noise, image_motion, motion_blur
 from .raster import Renderer
+from .handheld import HandHeld, sweep_loop, turn_in_place
 from .room import make_room
 from .trajectory import LoopPath, map_path, query_path
 
 FORMAT = "rgbd-reloc-synth/1"
+QUERY_KINDS = ("loop", "fast", "rotation")   # walks written as query-<kind>
 
 
 @dataclass(frozen=True)
@@ -50,6 +59,9 @@ class SceneConfig:
     png_compression: int = 3          # zlib level of the depth (and PNG colour) images, 0-9
     fps: float = 30.0
     clutter: float = 1.0              # scales how much furniture is tried along the walls
+    scale: float = 1.0                # the whole room and every walk this many times as large
+    query_kinds: tuple = ()           # extra query walks query-<kind>: loop, fast, rotation (handheld)
+    hand: HandHeld = field(default_factory=HandHeld)   # how the fast and rotation walks move
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -58,6 +70,13 @@ class SceneConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["depth_noise"] = None if self.depth_noise is None else asdict(self.depth_noise)
+        # scene.json of scenes rendered before these settings existed stays valid for resuming
+        if self.scale == 1.0:
+            del d["scale"]
+        if not self.query_kinds:
+            del d["query_kinds"], d["hand"]
+        else:
+            d["query_kinds"] = list(self.query_kinds)
         return d
 
 
@@ -90,43 +109,87 @@ def make_config(conf: str | SceneConfig = "default", **overrides) -> SceneConfig
         raise ValueError(f"invalid scene configuration: {conf}")
     if conf.color_ext not in (".png", ".jpg"):
         raise ValueError(f"color_ext must be .png or .jpg, got {conf.color_ext!r}")
+    if not conf.scale > 0:
+        raise ValueError(f"scale must be positive, got {conf.scale}")
+    conf = replace(conf, query_kinds=tuple(conf.query_kinds))
+    bad = [k for k in conf.query_kinds if k not in QUERY_KINDS]
+    if bad or len(set(conf.query_kinds)) != len(conf.query_kinds):
+        raise ValueError(f"query_kinds must be distinct kinds of {', '.join(QUERY_KINDS)}, got {conf.query_kinds}")
     return conf
 
 
 @dataclass
 class SynthScene:
-    """A generated room with its renderer and camera walks (nothing written yet)."""
+    """A generated room with its renderer and camera walks (nothing written yet).
+
+    The renderer and the walks live in the unscaled room; ``poses``, ``frame`` and ``frames`` give
+    everything in the world scaled by ``conf.scale``.
+    """
     seed: int
     conf: SceneConfig
     renderer: Renderer
-    paths: dict            # name ("map", "query", "query2", ...) -> LoopPath
+    paths: dict            # name ("map", "query", "query2", "query-fast", ...) -> LoopPath or a handheld walk
     _bank: NoiseBank | None = None
 
     @property
     def intrinsics(self) -> Intrinsics:
         return self.renderer.intr
 
+    def frame_count(self, name: str) -> int:
+        return self.conf.map_frames if name == "map" else self.conf.query_frames
+
+    def times(self, name: str) -> np.ndarray:
+        """Colour instants (seconds) of a walk's frames: the frame rate for a loop walk, the
+        sampled instants of the stream for a hand-held one."""
+        walk, n = self.paths[name], self.frame_count(name)
+        return np.arange(n) / self.conf.fps if isinstance(walk, LoopPath) else walk.times(n)
+
+    def _unscaled_poses(self, name: str) -> np.ndarray:
+        walk, n = self.paths[name], self.frame_count(name)
+        return walk.poses(n) if isinstance(walk, LoopPath) else walk.pose_at(walk.times(n))
+
     def poses(self, name: str) -> np.ndarray:
-        n = self.conf.map_frames if name == "map" else self.conf.query_frames
-        return self.paths[name].poses(n)
+        """Ground truth T_wc of a walk's frames (at their colour instants), in the scaled world."""
+        return _scale_poses(self._unscaled_poses(name), self.conf.scale)
 
     def frame(self, name: str, i: int, poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Frame i of a walk: (colour BGR uint8, depth float32 metres, T_wc), sensor effects applied."""
+        """Frame i of a walk: (colour BGR uint8, depth float32 metres, T_wc), sensor effects applied.
+
+        ``poses`` (this walk's ``poses(name)``, scaled world) only saves computing them again. A
+        hand-held walk's colour is blurred over its exposure and its depth rendered at the pose
+        ``depth_delay`` later; T_wc is always the pose at the colour instant.
+        """
         poses = self.poses(name) if poses is None else poses
+        scale = self.conf.scale
         T = poses[i]
-        out = self.renderer.render(T)
+        Tu = _scale_poses(T[None], 1.0 / scale)[0] if scale != 1.0 else T
+        out = self.renderer.render(Tu)
         rng = np.random.default_rng([self.seed, 7, _stream(name), i])
         color = out.color
-        if self.conf.motion_blur > 0 and len(poses) > 1:
-            # the pose one frame later (for the last frame: its previous step repeated)
-            T_next = poses[i + 1] if i + 1 < len(poses) else T @ np.linalg.inv(poses[i - 1]) @ T
-            motion = image_motion(out.depth, T, T_next, self.renderer.K) * self.conf.motion_blur
-            color = motion_blur(color, motion)
+        walk = self.paths[name]
+        seen = out           # the render whose depth the sensor measures
+        if isinstance(walk, LoopPath):
+            if self.conf.motion_blur > 0 and len(poses) > 1:
+                # the pose one frame later (for the last frame: its previous step repeated)
+                T_next = poses[i + 1] if i + 1 < len(poses) else T @ np.linalg.inv(poses[i - 1]) @ T
+                if scale != 1.0:
+                    T_next = _scale_poses(T_next[None], 1.0 / scale)[0]
+                motion = image_motion(out.depth, Tu, T_next, self.renderer.K) * self.conf.motion_blur
+                color = motion_blur(color, motion)
+        else:
+            hand = self.conf.hand
+            t = float(walk.times(self.frame_count(name))[i])
+            if hand.exposure > 0:
+                T_end = walk.pose_at([t + hand.exposure / self.conf.fps])[0]
+                color = motion_blur(color, image_motion(out.depth, Tu, T_end, self.renderer.K))
+            if hand.depth_delay != 0:
+                seen = self.renderer.render(walk.pose_at([t + hand.depth_delay])[0])
         if self._bank is None:
             self._bank = NoiseBank([self.seed, 9], color.shape)
         color = add_color_noise(color, rng, self.conf.color_noise, self._bank)
-        depth = out.depth if self.conf.depth_noise is None else \
-            apply_depth_noise(out.depth, out.cos_incidence, rng, self.conf.depth_noise, self._bank)
+        exact = seen.depth if scale == 1.0 else seen.depth * np.float32(scale)
+        depth = exact if self.conf.depth_noise is None else \
+            apply_depth_noise(exact, seen.cos_incidence, rng, self.conf.depth_noise, self._bank)
         return color, depth, T
 
     def frames(self, name: str = "map") -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -135,12 +198,26 @@ class SynthScene:
             yield self.frame(name, i, poses)
 
 
+def _scale_poses(T: np.ndarray, s: float) -> np.ndarray:
+    """Poses of a world scaled by s: the same rotations, translations times s."""
+    if s == 1.0:
+        return T
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[..., :3, 3] *= s
+    return out
+
+
 def _stream(name: str) -> int:
-    return 0 if name == "map" else int(name[5:] or 1)
+    """The noise stream of a walk: map 0, query N, query-<kind> 100 + the kind's place."""
+    if name == "map":
+        return 0
+    if name.startswith("query-"):
+        return 100 + QUERY_KINDS.index(name[6:])
+    return int(name[5:] or 1)
 
 
-def query_names(n: int) -> list[str]:
-    return [("query" if k == 0 else f"query{k + 1}") for k in range(n)]
+def query_names(n: int, kinds: tuple = ()) -> list[str]:
+    return [("query" if k == 0 else f"query{k + 1}") for k in range(n)] + [f"query-{k}" for k in kinds]
 
 
 def build_scene(seed: int = 0, conf: str | SceneConfig = "default", **overrides) -> SynthScene:
@@ -149,9 +226,17 @@ def build_scene(seed: int = 0, conf: str | SceneConfig = "default", **overrides)
     room = make_room(seed, clutter=conf.clutter)
     rng = np.random.default_rng([seed, 1])
     base = map_path(room, rng)
-    paths: dict[str, LoopPath] = {"map": base}
+    paths: dict = {"map": base}
     for name in query_names(conf.queries):
         paths[name] = query_path(base, rng, conf.query_spread)
+    for kind in conf.query_kinds:   # each kind from its own stream: adding one changes no other walk
+        krng = np.random.default_rng([seed, 2, QUERY_KINDS.index(kind)])
+        if kind == "loop":
+            paths["query-loop"] = query_path(base, krng, conf.query_spread)
+        elif kind == "fast":
+            paths["query-fast"] = sweep_loop(base, krng, conf.hand, conf.fps, conf.query_spread)
+        else:
+            paths["query-rotation"] = turn_in_place(base, krng, conf.hand, conf.fps)
     return SynthScene(int(seed), conf, Renderer(room, conf.intrinsics), paths)
 
 
@@ -180,7 +265,7 @@ def render_scene(out_dir, seed: int = 0, conf: str | SceneConfig = "default", pr
                                   f"(seed {old.get('seed')}); choose another folder")
     info_path.write_text(json.dumps(info, indent=1) + "\n")
     written = {}
-    for name in ["map"] + query_names(conf.queries):
+    for name in ["map"] + query_names(conf.queries, conf.query_kinds):
         written[name] = _write_walk(sc, name, out / name, progress)
     return written
 
@@ -188,12 +273,15 @@ def render_scene(out_dir, seed: int = 0, conf: str | SceneConfig = "default", pr
 def _write_walk(sc: SynthScene, name: str, root: Path, progress) -> Path:
     conf = sc.conf
     poses = sc.poses(name)
+    times = sc.times(name)
     done = 0
     if (root / "frames.csv").is_file():
         done = len(open_frames(root))
     if done >= len(poses):
         return root
     meta = {"synthetic": {"format": FORMAT, "seed": sc.seed, "walk": name}}
+    if conf.scale != 1.0:
+        meta["synthetic"]["scale"] = conf.scale
     idx = range(done, len(poses))
     it = idx if progress is None else progress(idx, desc=f"{root.parent.name}/{name}", total=len(idx))
     with FrameWriter(root, sc.intrinsics, depth_scale=1000, color_ext=conf.color_ext, append=done > 0,
@@ -206,7 +294,7 @@ def _write_walk(sc: SynthScene, name: str, root: Path, progress) -> Path:
                 color = _encode(Path(tmp) / "c.png", color, [cv2.IMWRITE_PNG_COMPRESSION, int(conf.png_compression)])
             raw = np.clip(np.round(depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
             depth = _encode(Path(tmp) / "d.png", raw, [cv2.IMWRITE_PNG_COMPRESSION, int(conf.png_compression)])
-            w.add(color, depth, i / conf.fps, T)
+            w.add(color, depth, float(times[i]), T)
     return root
 
 

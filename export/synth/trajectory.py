@@ -30,7 +30,15 @@ class LoopPath:
 
     def poses(self, n: int) -> np.ndarray:
         """n camera-to-world poses (n x 4 x 4) along one walk around the loop."""
-        s = np.arange(n) / max(n, 1)
+        return self.at(np.arange(n) / max(n, 1))
+
+    def at(self, s, yaw_add=0.0, pitch_add=0.0) -> np.ndarray:
+        """Poses (len(s) x 4 x 4) at the shares ``s`` of the loop (0 = start, 1 = once around).
+
+        ``yaw_add`` and ``pitch_add`` (radians, scalars or one per share) turn the camera on top
+        of the loop's own heading, which is how a hand-held sweep rides on a walk (``handheld``).
+        """
+        s = np.atleast_1d(np.asarray(s, dtype=np.float64))
         th = self.phase + self.direction * 2 * np.pi * s
         ph = self.wobble_phases
         k = self.wobble
@@ -38,8 +46,8 @@ class LoopPath:
         x = self.center[0] + self.radii[0] * r * np.cos(th)
         y = self.center[1] + self.radii[1] * r * np.sin(th)
         z = self.height + 0.08 * k * np.sin(2 * 2 * np.pi * s + ph[1])
-        yaw = th + self.yaw_offset + 0.35 * k * np.sin(4 * 2 * np.pi * s + ph[2])
-        pitch = self.pitch + 0.12 * k * np.sin(3 * 2 * np.pi * s + ph[3])
+        yaw = th + self.yaw_offset + 0.35 * k * np.sin(4 * 2 * np.pi * s + ph[2]) + yaw_add
+        pitch = self.pitch + 0.12 * k * np.sin(3 * 2 * np.pi * s + ph[3]) + pitch_add
         roll = 0.04 * k * np.sin(5 * 2 * np.pi * s + ph[4])
         return np.stack([camera_pose((xi, yi, zi), yw, pt, rl) for xi, yi, zi, yw, pt, rl
                          in zip(x, y, z, yaw, pitch, roll)])

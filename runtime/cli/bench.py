@@ -16,6 +16,11 @@
       onnxruntime fp32, load average, optional onnxruntime profile. The torch eager rows come
       from the export side: `python -m rgbd_reloc.export.bench models QUERIES ...` (same options)
 
+  reloc-bench suite SUITE_DIR [--configs default,baseline] [--alpha 0.5|auto] [--protocol NAME=MAP:QUERY]
+      every pose configuration on every protocol of a suite (reloc-synth suite) and of any other
+      map/query pair given: full success, precision, share reported, median rotation error, and
+      full success on the trusted queries where the query folder lists them (trusted.txt)
+
 Results are printed as a Markdown table and written as JSON (--json) for BENCHMARKS.md.
 """
 from __future__ import annotations
@@ -107,6 +112,40 @@ def cmd_models(a) -> int:
     return 0
 
 
+def cmd_suite(a) -> int:
+    from ..bench_suite import check_alpha, cpu_model, parse_protocol, read_suite, run_suite, select, suite_table
+    from ..pose import POSE_PRESETS
+    log = lambda s: print(s, file=sys.stderr)  # noqa: E731
+    try:
+        check_alpha(a.alpha)
+        configs = [c for c in a.configs.split(",") if c]
+        bad = [c for c in configs if c not in POSE_PRESETS]
+        if bad or not configs:
+            raise ValueError(f"--configs takes pose configurations of {', '.join(POSE_PRESETS)}, got {a.configs!r}")
+        protocols = select(read_suite(a.suite), [n for n in (a.protocols or "").split(",") if n]) if a.suite else []
+        protocols += [parse_protocol(s) for s in a.protocol or []]
+        if not protocols:
+            raise ValueError("give SUITE_DIR (a folder with suite.json) or --protocol NAME=MAPDIR:QUERYDIR")
+        names = [p.name for p in protocols]
+        if len(set(names)) != len(names):
+            raise ValueError(f"protocol names must be distinct, got {', '.join(names)}")
+    except (ValueError, FileNotFoundError) as e:
+        print(f"reloc-bench suite: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(a.out) if a.out else (Path(a.suite) / "runs" if a.suite else Path("reloc-bench-suite"))
+    rows = run_suite(protocols, out, configs=configs, alpha=a.alpha, cache_dir=a.cache_dir, threads=a.threads,
+                     limit=a.limit, log=log)
+    cpu = cpu_model()
+    print(f"CPU: {cpu}")
+    print(f"alpha {a.alpha}; runs in {out}")
+    print()
+    print(suite_table(rows, configs))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"cpu": cpu, "alpha": a.alpha, "configs": configs, "suite": rows},
+                                           indent=1, default=float) + "\n")
+    return 1 if any("error" in r for r in rows) else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="reloc-bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -175,6 +214,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="onnxruntime profile per network: auto = where ORT fp32 is < 2x faster than torch eager")
     p.add_argument("--json", default=None, help="write the whole result as JSON here")
     p.set_defaults(fn=cmd_models)
+    p = sub.add_parser("suite", help="pose configurations side by side on every protocol of a suite "
+                                     "(reloc-synth suite) and on other map/query pairs")
+    p.add_argument("suite", nargs="?", help="folder with suite.json (reloc-synth suite OUT)")
+    p.add_argument("--protocol", action="append", metavar="NAME=MAPDIR:QUERYDIR",
+                   help="another protocol (repeatable), e.g. "
+                        "kitchen-hard=/tmp/splits/kitchen-hard/map:/tmp/splits/kitchen-hard/query")
+    p.add_argument("--protocols", default=None,
+                   help="only these protocols of the suite, comma-separated (default: all; --protocol ones always run)")
+    p.add_argument("--configs", default="default,baseline",
+                   help="pose configurations, comma-separated (default %(default)s; see reloc-run --pose)")
+    p.add_argument("--alpha", default="0.5", help="Net-AF weight of RGB in [0, 1], or 'auto' (default 0.5)")
+    p.add_argument("--out", default=None,
+                   help="where the runs go, OUT/<protocol>/<config>-alpha-<alpha> (default SUITE_DIR/runs)")
+    p.add_argument("--cache-dir", default=None, help="map cache folder (default as reloc-run)")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
+    p.add_argument("--limit", type=int, default=None, help="only the first N queries of each protocol")
+    p.add_argument("--json", default=None, help="write the rows as JSON here")
+    p.set_defaults(fn=cmd_suite)
     return ap
 
 
