@@ -15,7 +15,7 @@ in ``KeyframeView.cache``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -39,18 +39,42 @@ class IcpConfig:
     noise_weights: bool = True           # weight residuals by 1/sigma(z)^2 of a Kinect-like sensor
     huber: float = 0.02                  # metres
     inlier_distance: float = 0.03        # fitness: a point within this of a keyframe surface
+    # free space: a query point lies in a keyframe's free space when it is nearer than the surface
+    # that keyframe saw along its ray by more than free_space_margin + free_space_rel * that depth
+    free_space_margin: float = 0.05      # metres
+    free_space_rel: float = 0.03
     seed: int = 0
     # gate (calibrated on the map frames with scripts/pose_dev/calibrate_gate.py, docs/pose.md)
     min_fitness: float = 0.50            # share of query points on a keyframe surface
     max_rmse: float = 0.015              # metres, of those points (point-to-plane)
     max_violation: float = 0.04          # share of visible query points in a keyframe's free space
     min_constraint: float = 0.03         # smallest eigenvalue of the normalised translation Hessian
+    min_constraint_rot: float = 0.03     # ... of the rotation block, normalised by the points' extent
+    # a hypothesis that converged elsewhere scoring within this of the winner (fitness minus
+    # violation) makes the depth-only pose ambiguous
+    min_rival_margin: float = 0.05
     min_feature_inliers_as_seed: int = 6 # a rejected feature pose with this many inliers is also tried
     refine_levels: int = 2               # refine_pose runs the last this many levels
     max_refine_shift: float = 0.15       # metres: a refinement that moves the pose further is refused
     max_refine_turn: float = 6.0         # degrees
     refine_points: int = 1200            # source points per level in refine_pose / refine_joint
     tolerance: float = 5e-4              # an ICP level stops once an update moves < this (rad and m)
+
+
+# The IcpConfig fields that are lengths (metres at the reference range ``PoseConfig.ref_depth``);
+# ``pose.for_query`` multiplies them by the query's range over that reference, so that a desk at
+# 0.7 m and a hall at 8 m meet the same relative tolerances as the kitchen they were calibrated on.
+ICP_LENGTHS = ("thresholds", "search_step", "max_range", "huber", "inlier_distance", "max_rmse",
+               "max_refine_shift", "free_space_margin")
+
+
+def scaled_icp(conf: IcpConfig, s: float) -> IcpConfig:
+    """``conf`` with every length of ``ICP_LENGTHS`` multiplied by ``s``."""
+    kw = {}
+    for k in ICP_LENGTHS:
+        v = getattr(conf, k)
+        kw[k] = tuple(float(x) * s for x in v) if isinstance(v, tuple) else float(v) * s
+    return replace(conf, **kw)
 
 
 @dataclass
@@ -316,13 +340,13 @@ def _associate(Pw: np.ndarray, st: _Stack, thr: float, proj=None):
     return i[close], qn[:, :3], qn[:, 3:]
 
 
-def _free_space(st: _Stack, proj):
+def _free_space(st: _Stack, proj, margin: float = 0.05, rel: float = 0.03):
     """Per source point: seen by some keyframe (its pixel has depth), and lying in a keyframe's free
-    space (well in front of the surface that keyframe saw along that ray)."""
+    space (in front of the surface that keyframe saw along that ray by more than margin + rel * depth)."""
     z, inside, pix = proj
     zt = np.where(inside, st.depth[pix], 0.0)
     seen = inside & (zt > 0)
-    viol = seen & (z < zt - (0.05 + 0.03 * zt))
+    viol = seen & (z < zt - (margin + rel * zt))
     return seen.any(0), viol.any(0)
 
 
@@ -443,8 +467,10 @@ def align_joint(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: flo
     return T
 
 
-def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float) -> dict:
-    """Fitness evidence of a pose: fitness, rmse, free-space violation, constraint, inlier count."""
+def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float,
+             free_space: tuple = (0.05, 0.03)) -> dict:
+    """Fitness evidence of a pose: fitness, rmse, free-space violation, constraint, inlier count.
+    ``free_space``: (margin metres, share of the depth) of ``_free_space``."""
     st = _stack(targets)
     Pw = transform(T, src_cam)
     n = len(Pw)
@@ -452,22 +478,36 @@ def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float
     idx, q, nrm = _associate(Pw, st, inlier_distance, proj)
     on_surface = np.zeros(n, bool)
     on_surface[idx] = True
-    visible, violating = _free_space(st, proj)
+    visible, violating = _free_space(st, proj, *free_space)
     r = np.einsum("ij,ij->i", Pw[idx] - q, nrm)
     center = Pw.mean(0) if n else np.zeros(3)
     _, H, _ = _gn_step(Pw, (idx, q, nrm), 1e9, center)
-    constraint = 0.0
+    constraint = constraint_rot = constraint6 = 0.0
     if H is not None and len(r) > 0:
         constraint = float(np.linalg.eigvalsh(H[3:, 3:] / len(r))[0])
+        # rotations, made dimensionless by the associated points' mean squared distance from the
+        # centre: 0 for a rotation the geometry leaves free (about a plane's normal, a cylinder's axis)
+        L2 = float(np.mean(np.sum((Pw[idx] - center) ** 2, axis=1)))
+        if L2 > 0:
+            D = np.r_[np.full(3, 1.0 / np.sqrt(L2)), np.ones(3)]
+            Hn = H * D[:, None] * D[None, :] / len(r)
+            constraint_rot = float(np.linalg.eigvalsh(Hn[:3, :3])[0])
+            constraint6 = float(np.linalg.eigvalsh(Hn)[0])
     n_vis = int(visible.sum())
     return {
         "fitness": float(on_surface.mean()) if n else 0.0,
         "rmse": float(np.sqrt(np.mean(r * r))) if len(r) else float("nan"),
         "violation": float((violating & ~on_surface).sum() / n_vis) if n_vis else 1.0,
         "constraint": constraint,
+        "constraint_rot": constraint_rot,
+        "constraint6": constraint6,
         "inliers": int(on_surface.sum()),
         "points": n,
     }
+
+
+def _fs(conf: IcpConfig) -> tuple:
+    return conf.free_space_margin, conf.free_space_rel
 
 
 def _subsample(P: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
@@ -480,13 +520,13 @@ def _same_pose(A: np.ndarray, B: np.ndarray, t: float = 0.03, deg: float = 2.0) 
     return float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < t and rotation_error_deg(A, B) < deg
 
 
-def _quick_score(src: np.ndarray, st: _Stack, T: np.ndarray, thr: float) -> float:
+def _quick_score(src: np.ndarray, st: _Stack, T: np.ndarray, thr: float, free_space: tuple = (0.05, 0.03)) -> float:
     """Share of points near a keyframe surface minus share in keyframe free space (no ICP)."""
     Pw = transform(T, src)
     proj = st.project(Pw)
     on = np.zeros(len(Pw), bool)
     on[_associate(Pw, st, thr, proj)[0]] = True
-    _, bad = _free_space(st, proj)
+    _, bad = _free_space(st, proj, *free_space)
     return float(on.mean() - (bad & ~on).mean())
 
 
@@ -504,7 +544,7 @@ def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.G
         for o in offs:
             T = tg.T_wc.copy()
             T[:3, 3] += tg.T_wc[:3, :3] @ o
-            scored.append((_quick_score(pts, targets, T, 2 * conf.thresholds[1]), T))
+            scored.append((_quick_score(pts, targets, T, 2 * conf.thresholds[1], _fs(conf)), T))
     scored.sort(key=lambda x: -x[0])
     return [T for _, T in scored[: conf.search_keep]]
 
@@ -531,7 +571,7 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     for h in hyps:
         T = align(levels[0], targets, h, conf.thresholds[0], conf.iterations[0], conf.huber, conf.noise_weights,
                   conf.tolerance)
-        ev = evaluate(levels[0], targets, T, conf.thresholds[-1] * 2)
+        ev = evaluate(levels[0], targets, T, conf.thresholds[-1] * 2, _fs(conf))
         scored.append((ev["fitness"] - ev["violation"], T))
     scored.sort(key=lambda x: -x[0])
     finals = []
@@ -539,14 +579,19 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
         for lvl in range(1, len(levels)):
             T = align(levels[lvl], targets, T, conf.thresholds[lvl], conf.iterations[lvl], conf.huber,
                       conf.noise_weights, conf.tolerance)
-        ev = evaluate(levels[-1], targets, T, conf.inlier_distance)
+        ev = evaluate(levels[-1], targets, T, conf.inlier_distance, _fs(conf))
         finals.append((ev["fitness"] - ev["violation"], T, ev))
     finals.sort(key=lambda x: -x[0])
-    _, T, ev = finals[0]
-    agreeing = sum(1 for _, T2, _ in finals if _same_pose(T, T2))
+    best, T, ev = finals[0]
+    same = [_same_pose(T, T2, conf.inlier_distance) for _, T2, _ in finals]
+    agreeing = sum(same)
+    # the best score among the hypotheses that ended elsewhere: a rival close to the winner means
+    # the depth alone cannot tell the two poses apart
+    rival = max((sc for (sc, _, _), s in zip(finals, same) if not s), default=-1.0)
     res = IcpResult(False, T, fitness=ev["fitness"], rmse=ev["rmse"], violation=ev["violation"],
                     constraint=ev["constraint"], inliers=ev["inliers"], num_points=ev["points"],
-                    agreeing=agreeing, details={**ev, "agreeing": agreeing, "hypotheses": len(hyps)})
+                    agreeing=agreeing, details={**ev, "agreeing": agreeing, "hypotheses": len(hyps),
+                                                "rival_margin": float(best - rival)})
     res.confidence = float(max(0.0, min(1.0, (ev["fitness"] - conf.min_fitness) / max(1 - conf.min_fitness, 1e-6)))
                            * max(0.0, 1.0 - ev["violation"] / max(conf.max_violation, 1e-6) / 2))
     if ev["fitness"] < conf.min_fitness:
@@ -557,6 +602,12 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
         res.reason = f"depth crosses keyframe free space ({ev['violation']:.2f} > {conf.max_violation:.2f})"
     elif ev["constraint"] < conf.min_constraint:
         res.reason = f"geometry leaves the pose unconstrained ({ev['constraint']:.3f} < {conf.min_constraint:.3f})"
+    elif ev["constraint_rot"] < conf.min_constraint_rot:
+        res.reason = (f"geometry leaves the rotation unconstrained ({ev['constraint_rot']:.4f} < "
+                      f"{conf.min_constraint_rot:.4f})")
+    elif res.details["rival_margin"] < conf.min_rival_margin:
+        res.reason = (f"ambiguous: another depth-only pose fits almost as well (margin "
+                      f"{res.details['rival_margin']:.3f} < {conf.min_rival_margin:.3f})")
     else:
         res.ok = True
     return res
@@ -625,4 +676,4 @@ def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     src = _subsample(sc.points(conf.strides[-1]), conf.max_points, rng)
     if len(src) < 50:
         return None
-    return evaluate(src, sc.stack, T, conf.inlier_distance)
+    return evaluate(src, sc.stack, T, conf.inlier_distance, _fs(conf))

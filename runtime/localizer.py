@@ -39,8 +39,9 @@ import numpy as np
 from .camera import Intrinsics
 from .icp import DepthQuery
 from .mapfile import PRECISIONS, MapMismatchError, RelocMap, check_compatible, load_map
+from .map_calibration import keyframe_view
 from .onnx_model import resolve_engine
-from .pose import KeyframeView, PoseConfig, estimate_pose
+from .pose import SCALE_RANGE, KeyframeView, PoseConfig, estimate_pose, scaled
 from .retrieval import auto_alpha, query_stats, topk_diverse
 from .search_index import FusedIndex
 
@@ -192,6 +193,9 @@ class LocalizationResult:
     num_correspondences: int = 0
     retrieval_distances: list[float] = field(default_factory=list)
     query_stats: dict = field(default_factory=dict)
+    # how the pose was decided beyond the method: the scale of the tolerances, whether the depth
+    # refinement was taken and why, the feature pose when the refined one is reported
+    decision: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {"ok": self.ok, "status": self.status, "reason": self.reason,
@@ -201,6 +205,8 @@ class LocalizationResult:
                 "alpha": round(float(self.alpha), 4), "retrieved": list(self.retrieved),
                 "retrieval_distances": [round(float(d), 5) for d in self.retrieval_distances],
                 "query_stats": {k: round(float(v), 4) for k, v in self.query_stats.items()},
+                "decision": {k: (np.asarray(v).round(9).tolist() if isinstance(v, np.ndarray)
+                                 else round(v, 5) if isinstance(v, float) else v) for k, v in self.decision.items()},
                 "timings_ms": {k: round(float(v), 2) for k, v in self.timings.items()}}
 
 
@@ -229,7 +235,17 @@ class Localizer:
         self.intrinsics = rmap.intrinsics
         self.precision = precision or rmap.precision
         self._small = rmap.small_intrinsics
-        self.diversity = diversity
+        # the map's own range over the pose stage's reference range: the tolerances' scale for a
+        # query without depth, and the scale of the retrieval's diversity radius
+        self.map_scale = map_scale(rmap, self.pose_config.ref_depth)
+        if self.pose_config.scale is None:
+            self.pose_config = scaled(self.pose_config, self.map_scale)
+        # which instant the map's poses are (map_calibration): the depth camera's -> report the
+        # refined pose without the colour check; the colour camera's, or not known -> check it
+        self.pose_reference = (rmap.header.get("pose_reference") or {}).get("instant")
+        if self.pose_config.refine_check is None:
+            self.pose_config = replace(self.pose_config, refine_check=self.pose_reference != "depth")
+        self.diversity = None if diversity is None else (float(diversity[0]) * self.map_scale, float(diversity[1]))
         # Retrieval reads every keyframe's global descriptors and pose per query: these stay the
         # map's memory-mapped float32 arrays (no copy). A keyframe's local features, points and
         # depth are read only when it is retrieved, into a bounded cache of views (``view``).
@@ -256,10 +272,7 @@ class Localizer:
         if v is not None:
             self._views.move_to_end(k)
             return v
-        m = self.map
-        pts, valid = m.points(k)
-        v = KeyframeView(str(m.names[k]), np.array(m.T_wc[k], dtype=np.float64), m.features(k),
-                         pts.astype(np.float64), valid.astype(bool), m.depth_m(k), self._small)
+        v = keyframe_view(self.map, k, self._small)
         self._views[k] = v
         while len(self._views) > self.view_cache:
             self._views.popitem(last=False)
@@ -308,6 +321,9 @@ class Localizer:
         """The checked colour image at the map's resolution and its intrinsics."""
         if not isinstance(intr, Intrinsics):
             raise TypeError(f"intrinsics must be an Intrinsics, got {type(intr).__name__}")
+        why = intr.implausible()
+        if why:
+            raise ValueError(f"query intrinsics refused: {why}")
         color = np.asarray(color_bgr)
         if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
             raise ValueError(f"colour must be HxWx3 uint8 BGR, got {color.dtype} {color.shape}")
@@ -435,10 +451,11 @@ class Localizer:
         views = [self.view(i) for i in idx]
         tm["views"] = (time.perf_counter() - t) * 1e3
         scene = None
+        conf = self.pose_config
         if local is not None and depth is not None:
             # while the worker extracts features: the candidates' ICP targets, the query's points
             t = time.perf_counter()
-            scene = DepthQuery(depth, intr, views, self.pose_config.icp).prepare(self.pose_config.icp.strides)
+            scene = DepthQuery(depth, intr, views, conf.icp).prepare(conf.icp.strides)
             tm["pose_prep"] = (time.perf_counter() - t) * 1e3
         if local is None:
             feats, tm["local_features"] = self._timed_features(color)
@@ -447,7 +464,7 @@ class Localizer:
             feats, tm["local_features"] = local.result()
             tm["local_features_wait"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
-        est = estimate_pose(feats, depth, intr, views, self.pose_config, scene=scene, executor=self._worker)
+        est = estimate_pose(feats, depth, intr, views, conf, scene=scene, executor=self._worker)
         tm["pose"] = (time.perf_counter() - t) * 1e3
         for k, v in (getattr(est, "timings", None) or {}).items():
             tm[f"pose.{k}"] = float(v)
@@ -459,4 +476,35 @@ class Localizer:
             inliers=_count(est.inliers), retrieved=[v.name for v in views], timings=tm,
             alpha=a, method=str(getattr(est, "method", "")), num_correspondences=int(
                 getattr(est, "num_correspondences", 0) or 0),
-            retrieval_distances=[float(x) for x in dist], query_stats=stats)
+            retrieval_distances=[float(x) for x in dist], query_stats=stats, decision=_decision(est, conf))
+
+
+def _decision(est, conf: PoseConfig) -> dict:
+    """What results.jsonl says of how the pose was decided (``LocalizationResult.decision``)."""
+    d = {"scale": float(conf.scale or 1.0)}
+    det = getattr(est, "details", None) or {}
+    if "refine_why" in det:
+        d["refined"] = bool(det.get("icp_refined"))
+        d["refinement"] = det["refine_why"]
+    if est.method == "icp":
+        d["depth_only"] = {k: det[k] for k in ("fitness", "rmse", "violation", "constraint", "constraint_rot",
+                                                "constraint6", "agreeing", "rival_margin") if k in det}
+    if det.get("icp_refined") and det.get("T_unrefined") is not None:
+        d["pose_unrefined"] = np.asarray(det["T_unrefined"])
+    return d
+
+
+def map_scale(rmap: RelocMap, ref_depth: float) -> float:
+    """The map's median keyframe depth over ``ref_depth`` (the header's ``scene.median_depth`` when
+    the map was built with it, else measured on up to 64 of its small depth images)."""
+    med = (rmap.header.get("scene") or {}).get("median_depth")
+    if med is None:
+        k = len(rmap)
+        if k == 0:
+            return 1.0
+        pick = np.unique(np.linspace(0, k - 1, min(k, 64)).astype(int))
+        meds = [np.median(d[d > 0]) for d in (np.asarray(rmap.depth_small[i]) for i in pick) if (d > 0).any()]
+        if not meds:
+            return 1.0
+        med = float(np.median(meds)) / 1000.0
+    return float(min(max(float(med) / ref_depth, SCALE_RANGE[0]), SCALE_RANGE[1]))

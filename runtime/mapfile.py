@@ -364,6 +364,7 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
                              "descriptors", "scores", "points_w", "valid", "depth_small", "color_small")}
     offsets = [0]
     valid_share = []
+    median_depth = []
     t0 = time.perf_counter()
     it = kfs if progress is None else progress(kfs, desc="map", total=len(kfs))
     for fr in it:
@@ -386,6 +387,8 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         lists["color_small"].append(cv2.resize(color, (sw, sh), interpolation=cv2.INTER_AREA))
         offsets.append(offsets[-1] + len(feats))
         valid_share.append(float((depth > 0).mean()))
+        if (depth > 0).any():
+            median_depth.append(float(np.median(depth[depth > 0])))
     build_s = time.perf_counter() - t0
     dim = int(lists["descriptors"][0].shape[1]) if lists["descriptors"] else 0
     desc_dtype = lists["descriptors"][0].dtype if lists["descriptors"] else np.float32
@@ -421,6 +424,7 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         except ValueError as e:
             if log:
                 log(f"auto-alpha not calibrated: {e}")
+    median = round(float(np.median(median_depth)), 4) if median_depth else None
     header = {
         "format": MAP_FORMAT,
         "created_unix": time.time(),
@@ -446,9 +450,25 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         "depth_small": {"width": sw, "height": sh, "units": "mm", "intrinsics": small_intr.to_dict(),
                         "rule": "block mean, 0 where under half valid or across an edge"},
         "fusion": {"default_alpha": 0.5, "auto": calibration, "seed": int(seed)},
+        # the range the map's frames see: the scale of the pose stage's tolerances without query depth
+        "scene": {"median_depth": median},
         "build_seconds": round(build_s, 2),
     }
+    if calibrate:
+        from .map_calibration import calibrate_map
+        rm = RelocMap(path=Path(out), header=header, **arrays)
+        header["pose_reference"] = calibrate_map(rm, lambda k: kfs[k].depth(), seed=seed, progress=progress)
+        if log and header["pose_reference"].get("instant") is None:
+            log(f"pose reference not calibrated ({header['pose_reference']['reason']}); the shipped default applies")
     return save_map(out, header, arrays)
+
+
+def write_header(path, header: dict) -> None:
+    """Replace a map's header.json (atomically: a temporary file renamed into place)."""
+    hp = Path(path) / "header.json"
+    tmp = hp.with_name(f".header.json.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(header, indent=1) + "\n")
+    os.replace(tmp, hp)
 
 
 def _json_safe(x):

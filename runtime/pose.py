@@ -34,7 +34,7 @@ import numpy as np
 from .camera import Intrinsics
 from .features import Features
 from .geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
-from .icp import DepthQuery, IcpConfig, depth_evidence, localize_depth, refine_joint, refine_pose
+from .icp import DepthQuery, IcpConfig, depth_evidence, localize_depth, refine_joint, refine_pose, scaled_icp
 from .matching import match_descriptors
 
 
@@ -114,10 +114,68 @@ class PoseConfig:
     pnp_max_rmse_px: float = 3.0
     max_keyframe_distance: float = 1.5   # metres from the nearest supporting keyframe
     max_keyframe_angle: float = 60.0     # degrees from the nearest supporting keyframe
+    # "full": every test below; "inliers": the inlier count alone (the plain baseline, ``pose_preset``)
+    gate: str = "full"
     depth_check: bool = True             # also test the query depth against the keyframes' depth
     min_depth_fitness: float = 0.35      # share of query depth points on a keyframe surface
     max_depth_violation: float = 0.08    # share of query depth points in a keyframe's free space
     icp: IcpConfig = field(default_factory=IcpConfig)
+    # Scale: every length above (``POSE_LENGTHS``, and ``icp.ICP_LENGTHS``) holds at ``ref_depth``, the
+    # median depth of the map frames it was calibrated on (the kitchen-hard map, docs/pose.md), and is
+    # multiplied by the range of the scene at hand over ``ref_depth`` (``scaled``): the Localizer
+    # takes the map's median keyframe depth (measured at build time, ``localizer.map_scale``); a
+    # direct call of ``estimate_pose`` with ``scale`` None takes the query's (``for_query``).
+    ref_depth: float = 1.88
+    scale: float | None = None
+    # the refinement is kept only when it does not move the feature inliers' reprojection in the
+    # colour image by more than this (the median error in pixels may grow by this share, plus
+    # refine_px): the pose is the colour image's, the depth may be taken at another instant.
+    # None: as the map's pose reference says (the Localizer: off for a map whose poses are the
+    # depth camera's, map_calibration), on elsewhere
+    refine_check: bool | None = None
+    refine_rel: float = 0.10
+    refine_px: float = 0.25
+    # when that check refuses the refinement: report the feature pose ("kabsch"), or the feature
+    # inliers' reprojection minimised from the refined pose ("pnp")
+    refused_refinement: str = "pnp"
+
+
+# The PoseConfig fields that are lengths in metres at ``PoseConfig.ref_depth`` (see ``for_query``).
+POSE_LENGTHS = ("threshold", "min_spread", "max_rmse", "pnp_min_spread", "max_keyframe_distance")
+
+
+def scaled(conf: PoseConfig, s: float) -> PoseConfig:
+    """``conf`` with every length (``POSE_LENGTHS``, ``icp.ICP_LENGTHS``) multiplied by ``s``, and
+    ``scale`` set to ``s`` (so that ``for_query`` leaves it alone)."""
+    kw = {k: float(getattr(conf, k)) * s for k in POSE_LENGTHS}
+    return replace(conf, icp=scaled_icp(conf.icp, s), scale=float(s), **kw)
+
+
+# the range of scale factors ``scaled`` is given (a 9 cm to 38 m scene at the reference 1.88 m)
+SCALE_RANGE = (0.05, 20.0)
+
+
+def depth_scale_factor(depth: np.ndarray | None, ref_depth: float, fallback: float = 1.0) -> float:
+    """The query's median valid depth over ``ref_depth`` (``fallback`` without valid depth), within
+    ``SCALE_RANGE``."""
+    lo, hi = SCALE_RANGE
+    if depth is None:
+        return float(fallback)
+    d = np.asarray(depth)
+    # every 4th pixel of every 4th row: the median to well under a percent, 16x fewer pixels
+    v = d[::4, ::4]
+    v = v[v > 0]
+    if len(v) < 16:
+        return float(fallback)
+    return float(min(max(float(np.median(v)) / ref_depth, lo), hi))
+
+
+def for_query(conf: PoseConfig, depth: np.ndarray | None, fallback: float = 1.0) -> PoseConfig:
+    """``conf`` scaled to this query's range (``depth_scale_factor``); unchanged when its scale is
+    already fixed. ``fallback``: the factor without query depth (e.g. the map's own range)."""
+    if conf.scale is not None:
+        return conf
+    return scaled(conf, depth_scale_factor(depth, conf.ref_depth, fallback))
 
 
 @dataclass
@@ -208,7 +266,8 @@ def confidence_from_evidence(inliers: int, inlier_ratio: float, spread: float, c
 
 def _solve_kabsch(P, Q, conf: PoseConfig):
     res = ransac_kabsch(P, Q, threshold=conf.threshold, confidence=conf.ransac_confidence,
-                        max_iterations=conf.max_iterations, seed=conf.seed, refit_rounds=conf.refit_rounds)
+                        max_iterations=conf.max_iterations, seed=conf.seed, refit_rounds=conf.refit_rounds,
+                        min_spread=0.01 * (conf.scale or 1.0))
     if res is None:
         return None, None, float("nan")
     return res.T, res.inliers, res.rmse
@@ -268,6 +327,8 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
     conf = conf or PoseConfig()
     if conf.method not in ("auto", "features", "icp"):
         raise ValueError(f"PoseConfig.method must be auto, features or icp, got {conf.method!r}")
+    if conf.gate not in ("full", "inliers"):
+        raise ValueError(f"PoseConfig.gate must be full or inliers, got {conf.gate!r}")
     if conf.refine_targets not in ("support", "all"):
         raise ValueError(f"PoseConfig.refine_targets must be support or all, got {conf.refine_targets!r}")
     cands = list(candidates)[: max(conf.topk, 1)]
@@ -279,12 +340,13 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
                              f"intrinsics say {intrinsics.width}x{intrinsics.height}")
     if not cands:
         return PoseEstimate(False, None, reason="no candidate keyframes", timings=timings)
+    conf = for_query(conf, query_depth)
 
     est = None
     # the query depth and the candidates' ICP targets, prepared once for refinement, depth check
     # and depth-only ICP (lazily: nothing is built unless one of them runs)
     if scene is None or scene.depth is not query_depth or len(scene.candidates) != len(cands) \
-            or any(a is not b for a, b in zip(scene.candidates, cands)):
+            or scene.max_range != conf.icp.max_range or any(a is not b for a, b in zip(scene.candidates, cands)):
         scene = DepthQuery(query_depth, intrinsics, cands, conf.icp)
     if conf.method in ("auto", "features") and query_feats is not None and len(query_feats) > 0:
         est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings, scene, executor)
@@ -408,6 +470,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if "pnp" in conf.refine and inl.sum() >= 6:
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
     refined = {}
+    T_depth = None          # the pose that fits the query depth: what the depth check tests
     if ("icp" in conf.refine or "joint" in conf.refine) and method == "kabsch" and scene.usable:
         rs = scene if conf.refine_targets == "all" else scene.subset(np.unique(ci[inl]))
         rc = rs.candidates
@@ -419,20 +482,86 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
         if r is not None:
             shift = float(np.linalg.norm(r[:3, 3] - T[:3, 3]))
             turn = rotation_error_deg(r, T)
-            refined = {"icp_shift": shift, "icp_turn": turn}
+            refined = {"icp_shift": shift, "icp_turn": turn, "icp_refined": 0}
             if shift <= conf.icp.max_refine_shift and turn <= conf.icp.max_refine_turn:
-                T = r
-                refined["icp_refined"] = 1
+                T_depth = r
+                take, why, e0, e1 = _refinement_verdict(T, r, Xw[inl], uv[inl], intr, conf)
+                refined.update({"refine_why": why, "reprojection_px": e0, "reprojection_refined_px": e1})
+                if take:
+                    refined["T_unrefined"] = T
+                    T = r
+                    refined["icp_refined"] = 1
+                elif conf.refused_refinement == "pnp":
+                    # the colour image's own pose: the feature inliers' reprojection minimised from
+                    # the depth's pose (which the query depth's other instant does not bias)
+                    Tc = _refine_pnp(r, Xw[inl], uv[inl], intr)
+                    ec = float(np.median(_reprojection_errors(inv_se3(Tc), Xw[inl], uv[inl], intr)))
+                    refined["reprojection_mixed_px"] = ec
+                    if ec <= e0 * (1.0 + conf.refine_rel) + conf.refine_px:
+                        refined["T_unrefined"] = T
+                        T = Tc
+                        refined["icp_refined"] = 1
+                        refined["refine_why"] = (f"{why}; its reprojection refined (PnP): "
+                                                 f"{e0:.2f} -> {ec:.2f} px")
+
+            else:
+                refined["refine_why"] = (f"refused: it moved the pose {shift:.3f} m / {turn:.1f} deg (more than "
+                                         f"{conf.icp.max_refine_shift:.3f} m / {conf.icp.max_refine_turn:.1f} deg)")
     if conf.refine:
         timings["refine"] = (time.perf_counter() - t2) * 1e3
-    est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene)
+    est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
+                T_check=T_depth)
     est.details.update(refined)
     est.details["early_exit"] = int(solved is not None)
     return est
 
 
+def colour_rotation(T_wc: np.ndarray, Xw: np.ndarray, uv: np.ndarray, intr: Intrinsics,
+                    rounds: int = 2) -> np.ndarray:
+    """``T_wc`` with its rotation replaced by the one that best points the camera's rays through the
+    keypoints ``uv`` at the world points ``Xw``, its centre kept (Wahba's problem, by SVD; a second
+    round without the rays more than 3x the median angle off)."""
+    C = np.asarray(T_wc, np.float64)[:3, 3]
+    d = np.asarray(Xw, np.float64) - C
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    b = np.stack([(uv[:, 0] - intr.cx) / intr.fx, (uv[:, 1] - intr.cy) / intr.fy, np.ones(len(uv))], 1)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    keep = np.ones(len(b), bool)
+    R = np.asarray(T_wc, np.float64)[:3, :3]
+    for _ in range(max(rounds, 1)):
+        if keep.sum() < 3:
+            break
+        U, _, Vt = np.linalg.svd(b[keep].T @ d[keep])          # d ~ R b
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+        R = Vt.T @ D @ U.T
+        ang = np.arccos(np.clip(np.einsum("ij,ij->i", b @ R.T, d), -1.0, 1.0))
+        keep = ang <= 3.0 * max(float(np.median(ang)), 1e-9)
+    return se3(R, C)
+
+
+def _refinement_verdict(T_feat, T_ref, Xw, uv, intr: Intrinsics, conf: PoseConfig):
+    """Whether to report the refined pose: (take, why, median reprojection error in px of the
+    feature inliers at the feature pose, the same at the refined pose).
+
+    The reported pose is the colour image's (the frame's timestamp and its keypoints are the
+    colour's); a depth image taken a few milliseconds apart while the camera turns pulls the ICP
+    refinement towards the depth's instant. The feature inliers' reprojection in the colour image
+    is evidence the ICP was not fitted on: the refinement is kept when it leaves that error no
+    worse than ``refine_rel`` of it plus ``refine_px``."""
+    e0 = float(np.median(_reprojection_errors(inv_se3(T_feat), Xw, uv, intr)))
+    e1 = float(np.median(_reprojection_errors(inv_se3(T_ref), Xw, uv, intr)))
+    if conf.refine_check is False:
+        return True, "taken (the map's poses are the depth camera's: not checked)", e0, e1
+    bound = e0 * (1.0 + conf.refine_rel) + conf.refine_px
+    if e1 <= bound:
+        return True, f"taken: reprojection {e0:.2f} -> {e1:.2f} px", e0, e1
+    return False, f"refused: reprojection {e0:.2f} -> {e1:.2f} px (> {bound:.2f})", e0, e1
+
+
 def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf: PoseConfig, base,
-          scene: DepthQuery) -> PoseEstimate:
+          scene: DepthQuery, T_check=None) -> PoseEstimate:
+    """The gate (module doc). ``T_check``: the pose that fits the query depth (its ICP refinement)
+    for the depth check, when it differs from the reported ``T``; None: ``T``."""
     uniq = int(len(np.unique(qi[inl])))
     ratio = uniq / max(len(np.unique(qi)), 1)
     if method == "kabsch":
@@ -447,7 +576,7 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     dev = None
     if conf.depth_check and method == "kabsch" and scene.usable:
         t0 = time.perf_counter()
-        dev = depth_evidence(query_depth, intr, cands, T, conf.icp, scene=scene)
+        dev = depth_evidence(query_depth, intr, cands, T if T_check is None else T_check, conf.icp, scene=scene)
         base["timings"]["depth_check"] = (time.perf_counter() - t0) * 1e3
         if dev is not None:
             details.update({"depth_fitness": dev["fitness"], "depth_violation": dev["violation"],
@@ -461,6 +590,9 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     min_spread = conf.min_spread if kab else conf.pnp_min_spread
     if uniq < min_inl:
         est.reason = f"low inliers ({uniq} < {min_inl})"
+    elif conf.gate == "inliers":
+        est.ok = True
+        est.T_wc = T
     elif ratio < min_ratio:
         est.reason = f"low inlier ratio ({ratio:.2f} < {min_ratio:.2f})"
     elif spread < min_spread:
@@ -482,6 +614,20 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
         est.ok = True
         est.T_wc = T
     return est
+
+
+POSE_PRESETS = ("default", "baseline")
+
+
+def pose_preset(name: str = "default") -> PoseConfig:
+    """A named pose configuration: ``default`` (the product), or ``baseline``: the plain pipeline every
+    figure is compared with (RANSAC-Kabsch on the pooled matches, PnP without depth, no refinement,
+    no depth-only fallback, a gate of the inlier count alone)."""
+    if name == "default":
+        return PoseConfig()
+    if name == "baseline":
+        return PoseConfig(method="features", refine="", gate="inliers", depth_check=False)
+    raise ValueError(f"unknown pose configuration {name!r}; one of {', '.join(POSE_PRESETS)}")
 
 
 def with_overrides(conf: PoseConfig, **kw) -> PoseConfig:

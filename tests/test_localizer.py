@@ -76,6 +76,14 @@ def test_bad_input_is_refused_clearly(kitchen, localizer):
         localizer.localize(q.color(), q.depth()[:100], q.intrinsics)
     with pytest.raises(ValueError, match="intrinsics say"):
         localizer.localize(q.color()[:200], q.depth()[:200], q.intrinsics)
+    # intrinsics no RGB-D camera has: poses lifted with them would be wrong and could look right
+    intr = q.intrinsics
+    for bad, what in ((replace(intr, fx=intr.fx * 10, fy=intr.fy * 10), "field of view"),
+                      (replace(intr, fx=intr.fx / 10, fy=intr.fy / 10), "field of view"),
+                      (replace(intr, fy=intr.fy * 3), "fx / fy"), (replace(intr, fx=float("nan")), "not finite"),
+                      (replace(intr, cx=-5.0), "principal point")):
+        with pytest.raises(ValueError, match=what):
+            localizer.localize(q.color(), q.depth(), bad)
     with pytest.raises(ValueError, match="alpha"):
         Localizer.from_map(kitchen[1], alpha=2.0)
     with pytest.raises(MapMismatchError, match="xfeat"):
@@ -85,7 +93,9 @@ def test_bad_input_is_refused_clearly(kitchen, localizer):
 def test_no_depth_falls_back_and_empty_depth_is_not_a_crash(kitchen, localizer):
     src, _ = kitchen
     q = src[QUERY_IDX[5]]
-    r = localizer.localize(q.color(), None, q.intrinsics)           # PnP on 2D-3D matches
+    # the default top-5 (the shared fixture retrieves 3: this query's PnP then ends at 3.1 px
+    # against the gate's 3.0)
+    r = Localizer.from_map(kitchen[1], alpha="auto").localize(q.color(), None, q.intrinsics)   # PnP on 2D-3D
     assert r.ok and r.method == "pnp" and _ok(r, q.pose, 0.10, 5.0), (r.status, r.reason)
     assert r.alpha == 1.0                                          # retrieval by colour alone
     r0 = localizer.localize(q.color(), np.zeros_like(q.depth()), q.intrinsics)

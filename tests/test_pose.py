@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -179,7 +180,7 @@ def test_refinement_aligns_to_the_supporting_keyframes(setup):
     "all" to every candidate: both refine (the ICP moved the pose) and agree within 1 cm, each
     within 5 cm / 3 deg of the ground truth; the depth check still sees every candidate."""
     q = setup["query"]
-    conf = PoseConfig(early_inliers=30, early_ratio=0.2)
+    conf = PoseConfig(early_inliers=30, early_ratio=0.2, refine_check=False)
     sup = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], conf)
     every = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"],
                           replace(conf, refine_targets="all"))
@@ -191,3 +192,63 @@ def test_refinement_aligns_to_the_supporting_keyframes(setup):
     assert translation_error(sup.T_wc, every.T_wc) < 0.01
     with pytest.raises(ValueError, match="refine_targets"):
         estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], replace(conf, refine_targets="one"))
+
+
+def _scaled_world(setup, s: float):
+    """The query and its candidates in a world s times the size: points, depth and translations."""
+    def scale_T(T):
+        T = np.array(T, np.float64)
+        T[:3, 3] *= s
+        return T
+    views = [KeyframeView(v.name, scale_T(v.T_wc), v.features, np.asarray(v.points_w) * s, v.valid,
+                          np.asarray(v.depth) * s, v.depth_intrinsics) for v in setup["near"]]
+    return views, setup["depth"] * s, scale_T(setup["query"].pose)
+
+
+@pytest.mark.parametrize("s", [0.3, 3.0])
+def test_the_same_decision_at_another_scale(setup, s):
+    """A desk (0.3x the kitchen) or a hall (3x): every tolerance follows the scene's range, so the
+    pose passes the gate there too and its error is the kitchen's, scaled (within 2 cm at the
+    kitchen's range: depth-edge tests in lifting and the ICP's noise weights are the sensor's, not scaled)."""
+    q = setup["query"]
+    ref = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    views, depth, gt = _scaled_world(setup, s)
+    est = estimate_pose(setup["feats"], depth, q.intrinsics, views, PoseConfig())
+    assert ref.ok and est.ok, (ref.reason, est.reason)
+    assert abs(est.details["keyframe_distance"] / s - ref.details["keyframe_distance"]) < 0.03
+    te, re = _err(est.T_wc, gt)
+    te0, re0 = _err(ref.T_wc, q.pose)
+    assert abs(te / s - te0) < 0.02 and abs(re - re0) < 0.5, (te / s, te0, re, re0)
+    assert abs(est.spread / s - ref.spread) < 0.01 * ref.spread + 1e-3
+
+
+def test_a_refinement_the_colour_image_disagrees_with_is_not_reported(setup):
+    """Depth taken while the camera turned (the query depth warped by 1.5 degrees): ICP follows the
+    depth's instant; the feature inliers' reprojection in the colour image says so, and the
+    reported pose is the colour's, nearer the ground truth than the refined one."""
+    q = setup["query"]
+    intr = q.intrinsics
+    d = setup["depth"]
+    v, u = np.nonzero(d > 0)
+    z = d[v, u].astype(np.float64)
+    P = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], 1)
+    R = rotvec_to_R(np.radians([0.0, 1.5, 0.0]))
+    Pc = P @ R.T
+    uu = np.rint(intr.fx * Pc[:, 0] / Pc[:, 2] + intr.cx).astype(int)
+    vv = np.rint(intr.fy * Pc[:, 1] / Pc[:, 2] + intr.cy).astype(int)
+    ok = (uu >= 0) & (uu < intr.width) & (vv >= 0) & (vv < intr.height)
+    warped = np.zeros_like(d)
+    order = np.argsort(-Pc[ok, 2])                      # far first, so that the nearest is written last
+    warped[vv[ok][order], uu[ok][order]] = Pc[ok, 2][order].astype(np.float32)
+    warped = np.where(warped > 0, warped, cv2.dilate(warped, np.ones((3, 3), np.uint8)))
+    checked = estimate_pose(setup["feats"], warped, intr, setup["near"], PoseConfig())
+    unchecked = estimate_pose(setup["feats"], warped, intr, setup["near"], PoseConfig(refine_check=False))
+    assert checked.ok and unchecked.ok, (checked.reason, unchecked.reason)
+    assert checked.details["refine_why"].startswith("refused")
+    assert unchecked.details["icp_refined"] == 1
+    assert _err(checked.T_wc, q.pose)[1] < _err(unchecked.T_wc, q.pose)[1]
+    # reported: the colour image's own pose (PnP from the refined one) or the feature pose
+    assert checked.details["reprojection_mixed_px"] < checked.details["reprojection_refined_px"]
+    kabsch = estimate_pose(setup["feats"], warped, intr, setup["near"],
+                           PoseConfig(refine_check=True, refused_refinement="kabsch"))
+    assert kabsch.ok and kabsch.details["icp_refined"] == 0

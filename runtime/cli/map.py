@@ -3,11 +3,13 @@
   reloc-map build FRAMES --out MAP [--features xfeat|superpoint|sift|asift|orb] [--global thumbnail|netvlad]
                                    [--keyframe-motion METRES,DEGREES] [--max-features N]
                                    [--precision fp32|fp16|int8]
+  reloc-map calibrate MAP [--frames FRAMES]     the pose reference of a map built before it was calibrated
   reloc-map info MAP
 
 FRAMES is any readable frame directory (native, TUM RGB-D, 7-Scenes) whose frames carry
 camera-to-world poses. The map folder holds the global descriptors (RGB and depth), the local
-features and their world-frame 3D points of every keyframe, and the auto-alpha calibration.
+features and their world-frame 3D points of every keyframe, the auto-alpha calibration and the pose
+reference (which camera the poses are: `reloc-map calibrate MAP` for a map built before it).
 --precision picks the shipped ONNX variants (models/<stem>.<precision>.onnx) the map is built with;
 the header records it, and reloc-run opens the map with the same ones.
 """
@@ -21,7 +23,7 @@ import numpy as np
 
 from ..frames import FrameFormatError, open_frames
 from ..localizer import BACKENDS, GLOBAL_KINDS, default_features, default_global
-from ..mapfile import PRECISIONS, MapFormatError, build_map, load_map
+from ..mapfile import PRECISIONS, MapFormatError, build_map, load_map, write_header
 from .common import progress
 
 
@@ -79,11 +81,44 @@ def describe(m) -> str:
                      f"({cal['samples']} calibration copies)")
     else:
         lines.append("  auto alpha      not calibrated")
+    ref = h.get("pose_reference")
+    if ref and ref.get("instant"):
+        lines.append(f"  pose reference  {ref['instant']} camera: held-out keyframes {ref['keyframes']}, median rotation "
+                     f"error {ref['rotation_deg_colour_checked']:.2f} deg colour-checked, "
+                     f"{ref['rotation_deg_refined']:.2f} deg refined")
+    else:
+        lines.append(f"  pose reference  not calibrated{' (' + ref['reason'] + ')' if ref else ''}: colour (default)")
+    med = (h.get("scene") or {}).get("median_depth")
+    lines.append(f"  median depth    {med:.2f} m" if med else "  median depth    not recorded")
     t = np.asarray(m.T_wc)[:, :3, 3]
     lines.append(f"  extent          {np.ptp(t, axis=0).round(2).tolist()} m")
     size = sum(p.stat().st_size for p in Path(m.path).iterdir())
     lines.append(f"  size on disk    {size / 1e6:.1f} MB")
     return "\n".join(lines)
+
+
+def cmd_calibrate(a) -> int:
+    """Calibrate an existing map on its own keyframes (their depth read from the source frames)."""
+    from ..map_calibration import calibrate_map
+    m = load_map(a.map)
+    src_path = a.frames or m.header["source"]["path"]
+    src = open_frames(src_path, tum_camera=a.tum_camera)
+    byname = {f.name: f for f in src}
+    missing = [str(n) for n in m.names if str(n) not in byname]
+    if missing:
+        raise ValueError(f"{src_path}: {len(missing)} of the map's {len(m)} keyframes are not there (first: "
+                         f"{missing[0]}); give the frames the map was built from with --frames")
+    names = [str(n) for n in m.names]
+    h = dict(m.header)
+    if not (h.get("scene") or {}).get("median_depth"):
+        meds = [np.median(d[d > 0]) for d in (byname[n].depth() for n in names[::max(1, len(names) // 50)])
+                if (d > 0).any()]
+        h["scene"] = {"median_depth": round(float(np.median(meds)), 4) if meds else None}
+        m.header = h
+    h["pose_reference"] = calibrate_map(m, lambda k: byname[names[k]].depth(), seed=a.seed, progress=progress)
+    write_header(a.map, h)
+    print(describe(load_map(a.map)))
+    return 0
 
 
 def cmd_info(a) -> int:
@@ -117,6 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the calibration's random choices (default 0)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
     p.set_defaults(fn=cmd_build)
+    p = sub.add_parser("calibrate", help="calibrate an existing map's pose reference on its own keyframes")
+    p.add_argument("map", type=Path)
+    p.add_argument("--frames", default=None, help="the frames it was built from (default: the header's source path)")
+    p.add_argument("--tum-camera", choices=["fr1", "fr2", "fr3"], default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(fn=cmd_calibrate)
     p = sub.add_parser("info", help="describe a map folder")
     p.add_argument("map", type=Path)
     p.set_defaults(fn=cmd_info)

@@ -19,6 +19,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ from ..localizer import BACKENDS, DIVERSITY, GLOBAL_KINDS, Localizer, default_fe
 from ..mapfile import PRECISIONS, MapFormatError, MapMismatchError, build_map, read_header
 from ..onnx_model import ENGINES
 from ..metrics import evaluate, format_table
-from ..pose import PoseConfig
+from ..pose import POSE_PRESETS, PoseConfig, pose_preset
 from .common import progress
 
 RUN_FORMAT = "rgbd-reloc-run/1"
@@ -128,11 +129,12 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
                 threads: int | None = None, viz_dir=None, limit: int | None = None,
                 global_desc: str | None = None, cache_dir=None, refine: str | None = None,
                 tum_camera: str | None = None, diversity=DIVERSITY, log=print, precision: str | None = None,
-                engine: str = "auto") -> dict:
+                engine: str = "auto", pose: str | PoseConfig = "default") -> dict:
     """Localize every query frame, writing results as they come; returns the summary (with metrics if GT).
 
     ``precision`` (fp32, fp16, int8; None: the map's) picks the ONNX model variants; ``engine``
-    (auto, onnxruntime, openvino) runs them."""
+    (auto, onnxruntime, openvino) runs them. ``pose``: a named pose configuration (``pose.pose_preset``:
+    default or baseline) or a ``PoseConfig``; ``refine`` overrides its refinement."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     src = open_frames(queries, tum_camera=tum_camera)
@@ -140,19 +142,23 @@ def run_queries(queries, map_path, out_dir, features: str | None = None, alpha="
                         log=log, precision=precision)
     a = alpha if alpha == "auto" else float(alpha)
     t_load = time.perf_counter()
-    conf = PoseConfig() if refine is None else PoseConfig(refine=refine)
+    conf = pose_preset(pose) if isinstance(pose, str) else pose
+    if refine is not None:
+        conf = replace(conf, refine=refine)
     loc = Localizer.from_map(mpath, features=features, alpha=a, topk=topk, threads=threads, pose_config=conf,
                              diversity=diversity, precision=precision, engine=engine)
     load_ms = (time.perf_counter() - t_load) * 1e3
     settings = {"format": RUN_FORMAT, "queries": str(Path(queries).resolve()), "map": str(Path(mpath).resolve()),
                 "features": loc.map.header["features"]["backend"], "global": loc.map.header["global"]["type"],
                 "precision": loc.precision, "engine": loc.engine, "alpha": a, "topk": int(topk), "refine": conf.refine,
+                "pose": pose if isinstance(pose, str) else "custom",
                 "diversity": None if diversity is None else [float(x) for x in diversity]}
     run_json = out / "run.json"
     if run_json.is_file():
         old = json.loads(run_json.read_text())
         old.setdefault("precision", "fp32")  # run folders from before the precision was recorded
         old.setdefault("engine", "onnxruntime")  # ... and the engine
+        old.setdefault("pose", "default")  # ... and the pose configuration
         if old != settings:
             diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
             raise ValueError(f"{out}: holds the results of another run ({diff}); choose another --out")
@@ -269,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "openvino there, the same full success but for one -nocolor query; BENCHMARKS.md)")
     ap.add_argument("--refine", choices=["none", "pnp", "icp", "pnp+icp"], default=None,
                     help="pose refinement after RANSAC (default: the pose stage's, PoseConfig.refine)")
+    ap.add_argument("--pose", choices=POSE_PRESETS, default="default",
+                    help="pose stage: default, or baseline (the plain pipeline: RANSAC-Kabsch, no refinement, no "
+                         "depth-only fallback, a gate of the inlier count alone; for comparison)")
     ap.add_argument("--diversity", default=",".join(f"{x:g}" for x in DIVERSITY), metavar="METRES,DEGREES|none",
                     help="pass over retrieved keyframes this close to a better-ranked one (default %(default)s; "
                          "none: plain top-k)")
@@ -346,7 +355,7 @@ def main(argv=None) -> int:
                         viz_dir=a.viz, limit=a.limit, global_desc=a.global_desc, cache_dir=a.cache_dir,
                         refine=None if a.refine is None else ("" if a.refine == "none" else a.refine),
                         tum_camera=a.tum_camera, diversity=_parse_diversity(a.diversity), log=log,
-                        precision=a.precision, engine=a.engine)
+                        precision=a.precision, engine=a.engine, pose=a.pose)
     except (FrameFormatError, MapFormatError, MapMismatchError, ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"reloc-run: error: {e}", file=sys.stderr)
         return 2

@@ -37,7 +37,8 @@ from rgbd_reloc.runtime.pose import PoseConfig, estimate_pose, with_overrides  #
 OPEN_GATE = dict(min_correspondences=4, min_inliers=3, min_inlier_ratio=0.0, min_spread=0.0, max_rmse=1.0,
                  pnp_min_inliers=4, pnp_min_inlier_ratio=0.0, pnp_min_spread=0.0, pnp_max_rmse_px=100.0,
                  min_depth_fitness=0.0, max_depth_violation=1.0, max_keyframe_distance=1e9, max_keyframe_angle=360.0,
-                 icp=dict(min_fitness=0.0, max_rmse=1.0, max_violation=1.0, min_constraint=0.0))
+                 icp=dict(min_fitness=0.0, max_rmse=1.0, max_violation=1.0, min_constraint=0.0,
+                          min_constraint_rot=0.0, min_rival_margin=0.0))
 
 
 def black_modify(img, rng):
