@@ -80,7 +80,10 @@ def calibration_inputs(frames, meta: dict, count: int = 32, seed: int = 0, indic
 
 
 def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0, indices=None,
-            method: str = "percentile") -> Path:
+            method: str = "percentile", reduce_range: bool = True) -> Path:
+    """A static QDQ int8 copy of ``src`` calibrated on ``count`` frames. ``reduce_range``: 7-bit
+    weights, so that the u8 x s8 products of CPUs without VNNI (AVX2 alone, most robot computers)
+    cannot saturate their 16-bit pair sums; the full range suits VNNI and AMX machines only."""
     from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
                                           quantize_static)
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -105,7 +108,7 @@ def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0, indices=None
         exclude = float_nodes(onnx.load(str(pre)))
         quantize_static(str(pre), str(q), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        op_types_to_quantize=["Conv"], nodes_to_exclude=exclude,
+                        op_types_to_quantize=["Conv"], nodes_to_exclude=exclude, reduce_range=reduce_range,
                         calibrate_method={"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
                                           "entropy": CalibrationMethod.Entropy}[method],
                         extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
@@ -113,6 +116,7 @@ def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0, indices=None
     return finalize(qm, Path(out), _variant_meta(meta, "int8", converted_from=Path(src).name, quant_format="QDQ",
                                                  per_channel=True, calibration_frames=count,
                                                  calibration_method=method, float_nodes=exclude,
+                                                 reduce_range=bool(reduce_range),
                                                  calibration_source="/".join(Path(calib_frames).parts[-2:])))
 
 
