@@ -39,7 +39,7 @@ import numpy as np
 from .camera import Intrinsics
 from .icp import DepthQuery
 from .mapfile import PRECISIONS, MapMismatchError, RelocMap, check_compatible, load_map
-from .map_calibration import keyframe_view
+from .map_calibration import apply_gate, gate_multipliers, keyframe_view
 from .onnx_model import resolve_engine
 from .pose import SCALE_RANGE, KeyframeView, PoseConfig, estimate_pose, scaled
 from .retrieval import auto_alpha, query_stats, topk_diverse
@@ -245,6 +245,9 @@ class Localizer:
         self.pose_reference = (rmap.header.get("pose_reference") or {}).get("instant")
         if self.pose_config.refine_check is None:
             self.pose_config = replace(self.pose_config, refine_check=self.pose_reference != "depth")
+        # the gate as the map's own keyframes made it (never looser than the shipped one)
+        if self.pose_config.gate == "full":
+            self.pose_config = apply_gate(self.pose_config, gate_multipliers(rmap.header))
         self.diversity = None if diversity is None else (float(diversity[0]) * self.map_scale, float(diversity[1]))
         # Retrieval reads every keyframe's global descriptors and pose per query: these stay the
         # map's memory-mapped float32 arrays (no copy). A keyframe's local features, points and

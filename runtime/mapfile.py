@@ -455,11 +455,14 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         "build_seconds": round(build_s, 2),
     }
     if calibrate:
-        from .map_calibration import calibrate_map
+        from .map_calibration import calibrate_gate, calibrate_map
         rm = RelocMap(path=Path(out), header=header, **arrays)
         header["pose_reference"] = calibrate_map(rm, lambda k: kfs[k].depth(), seed=seed, progress=progress)
         if log and header["pose_reference"].get("instant") is None:
             log(f"pose reference not calibrated ({header['pose_reference']['reason']}); the shipped default applies")
+        header["pose_gate"] = calibrate_gate(rm, lambda k: kfs[k].rgbd(), extractor, seed=seed, progress=progress)
+        if log and not header["pose_gate"].get("calibrated"):
+            log(f"pose gate not calibrated ({header['pose_gate']['reason']})")
     return save_map(out, header, arrays)
 
 

@@ -135,9 +135,12 @@ class PoseConfig:
     refine_check: bool | None = None
     refine_rel: float = 0.10
     refine_px: float = 0.25
-    # when that check refuses the refinement: report the feature pose ("kabsch"), or the feature
-    # inliers' reprojection minimised from the refined pose ("pnp")
-    refused_refinement: str = "pnp"
+    # when that check refuses the refinement: the refined pose's camera centre with the rotation
+    # that points its rays at the feature inliers ("rotation": in the milliseconds between the two
+    # images a turning camera changes its view much more than its position), the feature
+    # inliers' reprojection minimised from the refined pose in all six degrees ("pnp"), or the
+    # feature pose ("kabsch"). docs/pose.md, session 5
+    refused_refinement: str = "rotation"
 
 
 # The PoseConfig fields that are lengths in metres at ``PoseConfig.ref_depth`` (see ``for_query``).
@@ -329,6 +332,8 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
         raise ValueError(f"PoseConfig.method must be auto, features or icp, got {conf.method!r}")
     if conf.gate not in ("full", "inliers"):
         raise ValueError(f"PoseConfig.gate must be full or inliers, got {conf.gate!r}")
+    if conf.refused_refinement not in ("rotation", "pnp", "kabsch"):
+        raise ValueError(f"PoseConfig.refused_refinement must be rotation, pnp or kabsch, got {conf.refused_refinement!r}")
     if conf.refine_targets not in ("support", "all"):
         raise ValueError(f"PoseConfig.refine_targets must be support or all, got {conf.refine_targets!r}")
     cands = list(candidates)[: max(conf.topk, 1)]
@@ -491,18 +496,20 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
                     refined["T_unrefined"] = T
                     T = r
                     refined["icp_refined"] = 1
-                elif conf.refused_refinement == "pnp":
+                elif conf.refused_refinement in ("pnp", "rotation"):
                     # the colour image's own pose: the feature inliers' reprojection minimised from
-                    # the depth's pose (which the query depth's other instant does not bias)
-                    Tc = _refine_pnp(r, Xw[inl], uv[inl], intr)
+                    # the depth's pose (which the query depth's other instant does not bias), all
+                    # six degrees ("pnp") or its rotation alone about the depth's camera centre
+                    Tc = (_refine_pnp(r, Xw[inl], uv[inl], intr) if conf.refused_refinement == "pnp"
+                          else colour_rotation(r, Xw[inl], uv[inl], intr))
                     ec = float(np.median(_reprojection_errors(inv_se3(Tc), Xw[inl], uv[inl], intr)))
                     refined["reprojection_mixed_px"] = ec
                     if ec <= e0 * (1.0 + conf.refine_rel) + conf.refine_px:
                         refined["T_unrefined"] = T
                         T = Tc
                         refined["icp_refined"] = 1
-                        refined["refine_why"] = (f"{why}; its reprojection refined (PnP): "
-                                                 f"{e0:.2f} -> {ec:.2f} px")
+                        refined["refine_why"] = (f"{why}; the colour's {'rotation' if conf.refused_refinement == 'rotation' else 'pose (PnP)'} "
+                                                 f"at the depth's pose: reprojection {e0:.2f} -> {ec:.2f} px")
 
             else:
                 refined["refine_why"] = (f"refused: it moved the pose {shift:.3f} m / {turn:.1f} deg (more than "

@@ -3,7 +3,7 @@
   reloc-map build FRAMES --out MAP [--features xfeat|superpoint|sift|asift|orb] [--global thumbnail|netvlad]
                                    [--keyframe-motion METRES,DEGREES] [--max-features N]
                                    [--precision fp32|fp16|int8]
-  reloc-map calibrate MAP [--frames FRAMES]     the pose reference of a map built before it was calibrated
+  reloc-map calibrate MAP [--frames FRAMES]     the pose reference and gate of a map built before them
   reloc-map info MAP
 
 FRAMES is any readable frame directory (native, TUM RGB-D, 7-Scenes) whose frames carry
@@ -88,6 +88,15 @@ def describe(m) -> str:
                      f"{ref['rotation_deg_refined']:.2f} deg refined")
     else:
         lines.append(f"  pose reference  not calibrated{' (' + ref['reason'] + ')' if ref else ''}: colour (default)")
+    gate = h.get("pose_gate") or {}
+    if gate.get("calibrated"):
+        for meth, g in gate["methods"].items():
+            mult = ", ".join(f"{k} x{v:g}" for k, v in g["multipliers"].items()) or "as shipped"
+            lines.append(f"  gate {meth:<10} {mult}: {g['attempts']} held-out attempts, {g['correct']} correct; "
+                         f"shipped gate passes {g['shipped']['correct']} correct / {g['shipped']['wrong']} wrong, "
+                         f"chosen {g['chosen']['correct']} / {g['chosen']['wrong']}")
+    else:
+        lines.append(f"  gate            shipped{' (' + gate['reason'] + ')' if gate.get('reason') else ' (not calibrated)'}")
     med = (h.get("scene") or {}).get("median_depth")
     lines.append(f"  median depth    {med:.2f} m" if med else "  median depth    not recorded")
     t = np.asarray(m.T_wc)[:, :3, 3]
@@ -99,7 +108,8 @@ def describe(m) -> str:
 
 def cmd_calibrate(a) -> int:
     """Calibrate an existing map on its own keyframes (their depth read from the source frames)."""
-    from ..map_calibration import calibrate_map
+    from ..localizer import make_local_extractor
+    from ..map_calibration import calibrate_gate, calibrate_map
     m = load_map(a.map)
     src_path = a.frames or m.header["source"]["path"]
     src = open_frames(src_path, tum_camera=a.tum_camera)
@@ -116,6 +126,9 @@ def cmd_calibrate(a) -> int:
         h["scene"] = {"median_depth": round(float(np.median(meds)), 4) if meds else None}
         m.header = h
     h["pose_reference"] = calibrate_map(m, lambda k: byname[names[k]].depth(), seed=a.seed, progress=progress)
+    f = h["features"]
+    extractor = make_local_extractor(f["backend"], max_features=f["max_features"], precision=m.precision)
+    h["pose_gate"] = calibrate_gate(m, lambda k: byname[names[k]].rgbd(), extractor, seed=a.seed, progress=progress)
     write_header(a.map, h)
     print(describe(load_map(a.map)))
     return 0
@@ -152,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the calibration's random choices (default 0)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
     p.set_defaults(fn=cmd_build)
-    p = sub.add_parser("calibrate", help="calibrate an existing map's pose reference on its own keyframes")
+    p = sub.add_parser("calibrate", help="calibrate an existing map's pose reference and gate on its own keyframes")
     p.add_argument("map", type=Path)
     p.add_argument("--frames", default=None, help="the frames it was built from (default: the header's source path)")
     p.add_argument("--tum-camera", choices=["fr1", "fr2", "fr3"], default=None)
