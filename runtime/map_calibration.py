@@ -115,9 +115,11 @@ def calibrate_refinement(views: list, depths, intrinsics, conf, median_depth: fl
 # The gate's thresholds that a map's calibration may make stricter, and the multipliers of the
 # shipped value it tries (1 = shipped; never looser: a few dozen held-out keyframes can show that a
 # threshold lets wrong poses through, not that a looser one would keep them out elsewhere).
+# The feature gate's counts and ratios are left out: they fall with the query's image (blur, dark,
+# fast motion), which a map's carefully recorded keyframes do not show, so they would be tightened
+# against the wrong frames; its depth evidence depends on the scene's geometry, which they do show.
 GATE_GRID = {
-    "kabsch": {"min_inliers": (1.0, 1.5, 2.0, 3.0), "min_inlier_ratio": (1.0, 1.5, 2.0, 3.0),
-               "min_depth_fitness": (1.0, 1.15, 1.3, 1.6), "max_depth_violation": (1.0, 0.75, 0.5)},
+    "kabsch": {"min_depth_fitness": (1.0, 1.15, 1.3, 1.6), "max_depth_violation": (1.0, 0.75, 0.5, 0.35)},
     "icp": {"min_fitness": (1.0, 1.1, 1.2, 1.4), "max_rmse": (1.0, 0.8, 0.6), "max_violation": (1.0, 0.75, 0.5),
             "min_constraint": (1.0, 1.5, 2.0), "min_rival_margin": (1.0, 2.0, 4.0)},
 }
@@ -141,7 +143,8 @@ def _evidence(est, conf) -> dict | None:
         return None
     d = est.details
     if est.method == "kabsch":
-        return {"min_inliers": est.inliers, "min_inlier_ratio": est.inlier_ratio, "spread": est.spread,
+        return {"min_inliers": est.inliers, "min_inlier_ratio": est.inlier_ratio,
+                "spread": est.spread / max(d.get("inlier_range", conf.ref_depth) / conf.ref_depth, 1e-9),
                 "rmse": est.rmse, "kf_distance": d.get("keyframe_distance", 0.0), "kf_angle": d.get("keyframe_angle", 0.0),
                 "min_depth_fitness": d.get("depth_fitness", 1.0), "max_depth_violation": d.get("depth_violation", 0.0)}
     if est.method == "icp":

@@ -106,7 +106,10 @@ class PoseConfig:
     min_correspondences: int = 8
     min_inliers: int = 12                # unique query keypoints among the inliers
     min_inlier_ratio: float = 0.10       # inliers / matched query keypoints
-    min_spread: float = 0.20             # metres: 2nd principal std of the inlier 3D points
+    # 2nd principal std of the inlier 3D points (metres at ref_depth: the test scales it with the
+    # inliers' own median range, so that a view of a near desk is held to what a view of a wall
+    # twice as far would be)
+    min_spread: float = 0.20
     max_rmse: float = 0.025              # metres, of the 3D inliers
     pnp_min_inliers: int = 60
     pnp_min_inlier_ratio: float = 0.3
@@ -144,7 +147,7 @@ class PoseConfig:
 
 
 # The PoseConfig fields that are lengths in metres at ``PoseConfig.ref_depth`` (see ``for_query``).
-POSE_LENGTHS = ("threshold", "min_spread", "max_rmse", "pnp_min_spread", "max_keyframe_distance")
+POSE_LENGTHS = ("threshold", "max_rmse", "max_keyframe_distance")
 
 
 def scaled(conf: PoseConfig, s: float) -> PoseConfig:
@@ -571,15 +574,16 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     for the depth check, when it differs from the reported ``T``; None: ``T``."""
     uniq = int(len(np.unique(qi[inl])))
     ratio = uniq / max(len(np.unique(qi)), 1)
-    if method == "kabsch":
-        spread = inlier_spread(lifted[0][qi[inl]])
-    else:
-        spread = inlier_spread(transform(inv_se3(T), Xw[inl]))
+    Pc = lifted[0][qi[inl]] if method == "kabsch" else transform(inv_se3(T), Xw[inl])
+    spread = inlier_spread(Pc)
+    # the spread the inliers' range asks for (min_spread holds at ref_depth)
+    at_range = float(np.median(Pc[:, 2])) / conf.ref_depth if len(Pc) else 1.0
+    conf_spread = replace(conf, min_spread=conf.min_spread * at_range, pnp_min_spread=conf.pnp_min_spread * at_range)
     support_idx, counts = np.unique(ci[inl], return_counts=True)
     support = {cands[c].name: int(k) for c, k in zip(support_idx, counts)}
     d_kf, a_kf = _keyframe_agreement(T, cands, support_idx)
-    confidence = confidence_from_evidence(uniq, ratio, spread, conf)
-    details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf}
+    confidence = confidence_from_evidence(uniq, ratio, spread, conf_spread)
+    details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf, "inlier_range": at_range * conf.ref_depth}
     dev = None
     if conf.depth_check and method == "kabsch" and scene.usable:
         t0 = time.perf_counter()
@@ -594,7 +598,7 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     kab = method == "kabsch"
     min_inl = conf.min_inliers if kab else conf.pnp_min_inliers
     min_ratio = conf.min_inlier_ratio if kab else conf.pnp_min_inlier_ratio
-    min_spread = conf.min_spread if kab else conf.pnp_min_spread
+    min_spread = conf_spread.min_spread if kab else conf_spread.pnp_min_spread
     if uniq < min_inl:
         est.reason = f"low inliers ({uniq} < {min_inl})"
     elif conf.gate == "inliers":
