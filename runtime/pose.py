@@ -109,7 +109,7 @@ class PoseConfig:
     # 2nd principal std of the inlier 3D points (metres at ref_depth: the test scales it with the
     # inliers' own median range, so that a view of a near desk is held to what a view of a wall
     # twice as far would be)
-    min_spread: float = 0.20
+    min_spread: float = 0.15
     max_rmse: float = 0.025              # metres, of the 3D inliers
     pnp_min_inliers: int = 60
     pnp_min_inlier_ratio: float = 0.3
