@@ -86,7 +86,8 @@ class PoseConfig:
     seed: int = 0
     min_depth_points: int = 12           # fewer lifted query keypoints -> PnP
     # early exit: when the first candidate alone gives a 3D-3D pose with this many unique inlier
-    # keypoints and this inlier ratio, the others are not matched (0: always pool every candidate)
+    # keypoints and this inlier ratio, the others are not matched (0: always pool every candidate);
+    # only when the first two candidates show the same place (``_retrieval_agrees``)
     early_inliers: int = 150
     early_ratio: float = 0.5
     # when at least this share of the query keypoints (and min_depth_points) have depth, only the
@@ -421,6 +422,16 @@ def _strong_alone(query_feats, lifted, intr, qi, Xw, conf: PoseConfig):
     return None
 
 
+def _retrieval_agrees(cands, conf: PoseConfig) -> bool:
+    """Whether the first two candidates show the same place (within ``max_keyframe_distance`` and
+    ``max_keyframe_angle`` of each other): only then may the first alone decide (the early exit).
+    Where they do not, a repeated texture or object may have put the first one at its copy, and
+    the others must be heard."""
+    A, B = cands[0].T_wc, cands[1].T_wc
+    return (float(np.linalg.norm(A[:3, 3] - B[:3, 3])) <= conf.max_keyframe_distance
+            and rotation_error_deg(A, B) <= conf.max_keyframe_angle)
+
+
 def _add_ms(timings: dict, key: str, t0: float) -> float:
     """Add the milliseconds since ``t0`` to ``timings[key]``; returns now."""
     t = time.perf_counter()
@@ -448,7 +459,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     lifted = (None if query_depth is None else
               lift_keypoints(query_feats.keypoints.astype(np.float64), query_depth, intr))
     rows = _liftable(lifted, conf)
-    if conf.early_inliers > 0 and len(cands) >= 2 and query_depth is not None:
+    if conf.early_inliers > 0 and len(cands) >= 2 and query_depth is not None and _retrieval_agrees(cands, conf):
         # early exit: the first candidate alone; when it is not enough, its matches are kept and
         # pooled with the others'
         qi, Xw, ci = pool_correspondences(query_feats, cands, conf, which={0}, executor=executor, rows=rows)
