@@ -23,7 +23,7 @@ import platform
 from dataclasses import dataclass
 from pathlib import Path
 
-from .frames import open_frames
+from .frames import open_frames, read_json
 from .metrics import evaluate
 
 SUITE_FORMAT = "rgbd-reloc-suite/1"
@@ -47,10 +47,7 @@ def read_suite(suite_dir) -> list[Protocol]:
     path = root / "suite.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing (write a suite with reloc-synth suite {root})")
-    try:
-        info = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not JSON ({e})") from None
+    info = read_json(path, ValueError)
     if info.get("format") != SUITE_FORMAT:
         raise ValueError(f"{path}: format is {info.get('format')!r}, expected {SUITE_FORMAT!r}")
     out = []

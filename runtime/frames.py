@@ -190,24 +190,27 @@ def open_frames(path, tum_camera: str | None = None) -> FrameSource:
 # --------------------------------------------------------------------------- native
 
 
-def _read_json(path: Path) -> dict:
+def read_json(path: Path, error: type[Exception] = None) -> dict:
+    """A JSON file's content; a missing file or invalid JSON raises ``error`` (default
+    ``FrameFormatError``) naming the file and, for invalid JSON, the line."""
+    error = error or FrameFormatError
     try:
-        return json.loads(path.read_text())
+        return json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise FrameFormatError(f"{path}: missing") from None
+        raise error(f"{path}: missing") from None
     except json.JSONDecodeError as e:
-        raise FrameFormatError(f"{path}:{e.lineno}: invalid JSON ({e.msg})") from None
+        raise error(f"{path}:{e.lineno}: invalid JSON ({e.msg})") from None
 
 
 def _open_native(root: Path) -> FrameSource:
-    meta = _read_json(root / "meta.json")
+    meta = read_json(root / "meta.json")
     if meta.get("format") != NATIVE_FORMAT:
         raise FrameFormatError(f"{root / 'meta.json'}: format is {meta.get('format')!r}, expected {NATIVE_FORMAT!r}")
     scale = float(meta.get("depth_scale", 1000))
     if not scale > 0:
         raise FrameFormatError(f"{root / 'meta.json'}: depth_scale must be positive, got {scale}")
     try:
-        intr = Intrinsics.from_dict(_read_json(root / "intrinsics.json"), str(root / "intrinsics.json"))
+        intr = Intrinsics.from_dict(read_json(root / "intrinsics.json"), str(root / "intrinsics.json"))
     except ValueError as e:
         raise FrameFormatError(str(e)) from None
     csv_path = root / "frames.csv"
@@ -270,7 +273,7 @@ def tum_intrinsics(root: Path, camera: str | None, width: int = 640, height: int
     j = root / "intrinsics.json"
     if j.is_file():
         try:
-            return Intrinsics.from_dict(_read_json(j), str(j))
+            return Intrinsics.from_dict(read_json(j), str(j))
         except ValueError as e:
             raise FrameFormatError(str(e)) from None
     if camera is None:

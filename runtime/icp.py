@@ -482,17 +482,14 @@ def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float
     r = np.einsum("ij,ij->i", Pw[idx] - q, nrm)
     center = Pw.mean(0) if n else np.zeros(3)
     _, H, _ = _gn_step(Pw, (idx, q, nrm), 1e9, center)
-    constraint = constraint_rot = constraint6 = 0.0
+    constraint = constraint_rot = 0.0
     if H is not None and len(r) > 0:
         constraint = float(np.linalg.eigvalsh(H[3:, 3:] / len(r))[0])
         # rotations, made dimensionless by the associated points' mean squared distance from the
         # centre: 0 for a rotation the geometry leaves free (about a plane's normal, a cylinder's axis)
         L2 = float(np.mean(np.sum((Pw[idx] - center) ** 2, axis=1)))
         if L2 > 0:
-            D = np.r_[np.full(3, 1.0 / np.sqrt(L2)), np.ones(3)]
-            Hn = H * D[:, None] * D[None, :] / len(r)
-            constraint_rot = float(np.linalg.eigvalsh(Hn[:3, :3])[0])
-            constraint6 = float(np.linalg.eigvalsh(Hn)[0])
+            constraint_rot = float(np.linalg.eigvalsh(H[:3, :3] / (L2 * len(r)))[0])
     n_vis = int(visible.sum())
     return {
         "fitness": float(on_surface.mean()) if n else 0.0,
@@ -500,7 +497,6 @@ def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float
         "violation": float((violating & ~on_surface).sum() / n_vis) if n_vis else 1.0,
         "constraint": constraint,
         "constraint_rot": constraint_rot,
-        "constraint6": constraint6,
         "inliers": int(on_surface.sum()),
         "points": n,
     }

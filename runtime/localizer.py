@@ -41,7 +41,7 @@ from .icp import DepthQuery
 from .mapfile import PRECISIONS, MapMismatchError, RelocMap, check_compatible, load_map
 from .map_calibration import apply_gate, gate_multipliers, keyframe_view
 from .onnx_model import resolve_engine
-from .pose import SCALE_RANGE, KeyframeView, PoseConfig, estimate_pose, scaled
+from .pose import KeyframeView, PoseConfig, estimate_pose, scale_factor, scaled
 from .retrieval import auto_alpha, query_stats, topk_diverse
 from .search_index import FusedIndex
 
@@ -491,23 +491,12 @@ def _decision(est, conf: PoseConfig) -> dict:
         d["refinement"] = det["refine_why"]
     if est.method == "icp":
         d["depth_only"] = {k: det[k] for k in ("fitness", "rmse", "violation", "constraint", "constraint_rot",
-                                                "constraint6", "agreeing", "rival_margin") if k in det}
+                                                "agreeing", "rival_margin") if k in det}
     if det.get("icp_refined") and det.get("T_unrefined") is not None:
         d["pose_unrefined"] = np.asarray(det["T_unrefined"])
     return d
 
 
 def map_scale(rmap: RelocMap, ref_depth: float) -> float:
-    """The map's median keyframe depth over ``ref_depth`` (the header's ``scene.median_depth`` when
-    the map was built with it, else measured on up to 64 of its small depth images)."""
-    med = (rmap.header.get("scene") or {}).get("median_depth")
-    if med is None:
-        k = len(rmap)
-        if k == 0:
-            return 1.0
-        pick = np.unique(np.linspace(0, k - 1, min(k, 64)).astype(int))
-        meds = [np.median(d[d > 0]) for d in (np.asarray(rmap.depth_small[i]) for i in pick) if (d > 0).any()]
-        if not meds:
-            return 1.0
-        med = float(np.median(meds)) / 1000.0
-    return float(min(max(float(med) / ref_depth, SCALE_RANGE[0]), SCALE_RANGE[1]))
+    """The map's median keyframe depth (``RelocMap.median_depth``) over ``ref_depth``."""
+    return scale_factor(rmap.median_depth(), ref_depth)

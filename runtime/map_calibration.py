@@ -41,22 +41,35 @@ def keyframe_view(rmap, k: int, small_intrinsics=None):
                         small_intrinsics or rmap.small_intrinsics)
 
 
-def calibrate_map(rmap, depths, frames: int = 20, seed: int = 0, progress=None, conf=None) -> dict:
-    """``calibrate_refinement`` of a map (``RelocMap``, in memory or loaded); ``depths(k)``: keyframe
-    k's full-resolution depth. ``conf``: the shipped pose configuration (None: ``PoseConfig()``)."""
-    from .pose import PoseConfig, scaled
+def calibrate(rmap, frame_of, extractor, seed: int = 0, progress=None, conf=None) -> dict:
+    """A map's calibration on its own keyframes: ``{"pose_reference": ..., "pose_gate": ...}`` for
+    its header (``calibrate_refinement``, then ``calibrate_gate`` with the refinement check that
+    reference implies). ``frame_of(k)``: keyframe k's source frame (``frames.Frame``, full
+    resolution); ``extractor``: the map's local features; ``conf``: the shipped pose configuration
+    (None: ``PoseConfig()``), scaled here to the map's median depth."""
+    from .pose import PoseConfig, scale_factor, scaled
     conf = conf or PoseConfig()
-    med = (rmap.header.get("scene") or {}).get("median_depth") or conf.ref_depth
+    med = rmap.median_depth() or conf.ref_depth
+    conf = scaled(conf, scale_factor(med, conf.ref_depth))
     views = [keyframe_view(rmap, k) for k in range(len(rmap))]
-    return calibrate_refinement(views, depths, rmap.intrinsics, scaled(conf, med / conf.ref_depth), med,
-                                frames=frames, seed=seed, progress=progress)
+    ref = calibrate_refinement(views, lambda k: frame_of(k).depth(), rmap.intrinsics, conf, med, seed=seed,
+                               progress=progress)
+    conf = replace(conf, refine_check=ref.get("instant") != "depth")
+    gate = calibrate_gate(views, lambda k: frame_of(k).rgbd(), rmap.intrinsics, extractor, conf, med, seed=seed,
+                          progress=progress)
+    return {"pose_reference": ref, "pose_gate": gate}
+
+
+def _offsets(T: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (m) and angle (deg) of every keyframe pose from keyframe k's."""
+    return (np.linalg.norm(T[:, :3, 3] - T[k, :3, 3], axis=1),
+            np.array([rotation_error_deg(Tj, T[k]) for Tj in T]))
 
 
 def _candidates(T: np.ndarray, k: int, radius: float, n: int = 5) -> list[int]:
     """The n keyframes nearest to keyframe k in pose, farther than ``radius`` and within 60 degrees,
     its sequence neighbours (k-1, k+1) left out."""
-    d = np.linalg.norm(T[:, :3, 3] - T[k, :3, 3], axis=1)
-    ang = np.array([rotation_error_deg(Tj, T[k]) for Tj in T])
+    d, ang = _offsets(T, k)
     score = d + ang / 100.0
     idx = np.arange(len(T))
     score[np.abs(idx - k) <= 1] = np.inf
@@ -203,39 +216,35 @@ def choose_gate(attempts: list[tuple[str, dict, bool]], conf) -> dict:
     return out
 
 
-def calibrate_gate(rmap, frames, extractor, conf=None, n: int = GATE_FRAMES, seed: int = 0,
-                   progress=None) -> dict:
-    """The gate of a map, chosen on its own keyframes (``choose_gate``); ``frames(k)``: keyframe k's
-    (colour, depth) at full resolution. Each held-out keyframe is a query against its nearest
+def calibrate_gate(views: list, frames, intrinsics, extractor, conf, median_depth: float,
+                   n: int = GATE_FRAMES, seed: int = 0, progress=None) -> dict:
+    """The gate of a map, chosen on its own keyframes (``choose_gate``). ``views``: every keyframe's
+    ``KeyframeView``; ``frames(k)``: keyframe k's (colour, depth) at full resolution; ``conf``: the
+    pose configuration at the map's scale. Each held-out keyframe is a query against its nearest
     other keyframes (its sequence neighbours and those nearer than ``EXCLUDE_REL`` of the map's
     median depth left out) with its colour as it is and darkened (``illumination.dark_modify``),
     by depth alone (as a blind colour camera would leave it), and against keyframes from elsewhere
     (``FAR_REL``, ``FAR_DEG``) where any pose is wrong. A pose is correct within 5 cm (at the map's
     scale) and 5 degrees of the keyframe's own pose."""
     from .illumination import dark_modify
-    from .pose import PoseConfig, estimate_pose, scaled
+    from .pose import estimate_pose
 
-    conf = conf or PoseConfig()
-    K = len(rmap)
+    K = len(views)
     if K < MIN_KEYFRAMES:
         return {"calibrated": False, "reason": f"{K} keyframes (< {MIN_KEYFRAMES}): the shipped gate applies"}
-    med = (rmap.header.get("scene") or {}).get("median_depth") or conf.ref_depth
-    s = med / conf.ref_depth
-    conf = scaled(conf, s) if conf.scale is None else conf
-    views = [keyframe_view(rmap, k) for k in range(K)]
+    s = conf.scale or 1.0
     T = np.stack([v.T_wc for v in views])
     rng = np.random.default_rng([seed, 31])
     pick = np.sort(rng.choice(K, size=min(n, K), replace=False))
-    open_f = replace(_open_gate(conf), method="features", refine_check=conf.refine_check)
+    open_f = replace(_open_gate(conf), method="features")
     open_i = replace(_open_gate(conf), method="icp")
     attempts = []
     it = pick if progress is None else progress(pick, desc="calibrate gate", total=len(pick))
     for k in it:
         k = int(k)
-        near = [views[j] for j in _candidates(T, k, EXCLUDE_REL * med)]
-        d = np.linalg.norm(T[:, :3, 3] - T[k, :3, 3], axis=1)
-        ang = np.array([rotation_error_deg(Tj, T[k]) for Tj in T])
-        pool = np.flatnonzero((d > FAR_REL * med) | (ang > FAR_DEG))
+        near = [views[j] for j in _candidates(T, k, EXCLUDE_REL * median_depth)]
+        d, ang = _offsets(T, k)
+        pool = np.flatnonzero((d > FAR_REL * median_depth) | (ang > FAR_DEG))
         far = [views[int(j)] for j in rng.choice(pool, 5, replace=False)] if len(pool) >= 5 else []
         color, depth = frames(k)
         dark = extractor(dark_modify(color, rng)[0])
@@ -243,7 +252,7 @@ def calibrate_gate(rmap, frames, extractor, conf=None, n: int = GATE_FRAMES, see
                                      (views[k].features, far, open_f), (None, near, open_i), (None, far, open_i)):
             if not cands:
                 continue
-            est = estimate_pose(feats, depth, rmap.intrinsics, cands, conf_k)
+            est = estimate_pose(feats, depth, intrinsics, cands, conf_k)
             ev = _evidence(est, conf)
             if ev is None:
                 continue

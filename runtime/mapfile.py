@@ -43,6 +43,7 @@ import numpy as np
 
 from .camera import Intrinsics
 from .features import Features
+from .frames import read_json
 from .geometry import lift_keypoints, rotation_error_deg, transform, translation_error
 
 MAP_FORMAT = "rgbd-reloc-map/1"
@@ -114,6 +115,18 @@ class RelocMap:
 
     def depth_m(self, k: int) -> np.ndarray:
         return read_rows(self.depth_small, k, k + 1)[0].astype(np.float32) / 1000.0
+
+    def median_depth(self) -> float | None:
+        """The median depth (metres) the map's keyframes see: the header's ``scene.median_depth``
+        (measured on the full frames at build time), else measured on up to 64 of the small depth
+        images (maps built before it was recorded); None without any valid depth."""
+        med = (self.header.get("scene") or {}).get("median_depth")
+        if med:
+            return float(med)
+        k = len(self)
+        pick = np.unique(np.linspace(0, k - 1, min(k, 64)).astype(int)) if k else []
+        meds = [np.median(d[d > 0]) for d in (self.depth_m(int(i)) for i in pick) if (d > 0).any()]
+        return float(np.median(meds)) if meds else None
 
 
 def read_rows(arr: np.ndarray, a: int, b: int) -> np.ndarray:
@@ -209,10 +222,7 @@ def read_header(path) -> dict:
         raise MapFormatError(f"{path}: not a map folder (reloc-map build writes one)")
     if not hp.is_file():
         raise MapFormatError(f"{hp}: missing; {path} is not a map folder")
-    try:
-        header = json.loads(hp.read_text())
-    except json.JSONDecodeError as e:
-        raise MapFormatError(f"{hp}:{e.lineno}: invalid JSON ({e.msg})") from None
+    header = read_json(hp, MapFormatError)
     if header.get("format") != MAP_FORMAT:
         raise MapFormatError(f"{hp}: format is {header.get('format')!r}, this runtime reads {MAP_FORMAT!r}")
     return header
@@ -455,14 +465,12 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         "build_seconds": round(build_s, 2),
     }
     if calibrate:
-        from .map_calibration import calibrate_gate, calibrate_map
-        rm = RelocMap(path=Path(out), header=header, **arrays)
-        header["pose_reference"] = calibrate_map(rm, lambda k: kfs[k].depth(), seed=seed, progress=progress)
-        if log and header["pose_reference"].get("instant") is None:
-            log(f"pose reference not calibrated ({header['pose_reference']['reason']}); the shipped default applies")
-        header["pose_gate"] = calibrate_gate(rm, lambda k: kfs[k].rgbd(), extractor, seed=seed, progress=progress)
-        if log and not header["pose_gate"].get("calibrated"):
-            log(f"pose gate not calibrated ({header['pose_gate']['reason']})")
+        from .map_calibration import calibrate as calibrate_pose
+        header.update(calibrate_pose(RelocMap(path=Path(out), header=header, **arrays), lambda k: kfs[k], extractor,
+                                     seed=seed, progress=progress))
+        for key in ("pose_reference", "pose_gate"):
+            if log and header[key].get("reason"):
+                log(f"{key.replace('_', ' ')}: {header[key]['reason']}")
     return save_map(out, header, arrays)
 
 

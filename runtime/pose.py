@@ -162,27 +162,29 @@ def scaled(conf: PoseConfig, s: float) -> PoseConfig:
 SCALE_RANGE = (0.05, 20.0)
 
 
-def depth_scale_factor(depth: np.ndarray | None, ref_depth: float, fallback: float = 1.0) -> float:
-    """The query's median valid depth over ``ref_depth`` (``fallback`` without valid depth), within
-    ``SCALE_RANGE``."""
-    lo, hi = SCALE_RANGE
+def scale_factor(median_depth: float | None, ref_depth: float) -> float:
+    """A scene's median depth over ``ref_depth``, within ``SCALE_RANGE`` (1 when it is not known)."""
+    if not median_depth:
+        return 1.0
+    return float(min(max(float(median_depth) / ref_depth, SCALE_RANGE[0]), SCALE_RANGE[1]))
+
+
+def depth_scale_factor(depth: np.ndarray | None, ref_depth: float) -> float:
+    """``scale_factor`` of a depth image's median valid depth (1 without valid depth)."""
     if depth is None:
-        return float(fallback)
-    d = np.asarray(depth)
+        return 1.0
     # every 4th pixel of every 4th row: the median to well under a percent, 16x fewer pixels
-    v = d[::4, ::4]
+    v = np.asarray(depth)[::4, ::4]
     v = v[v > 0]
-    if len(v) < 16:
-        return float(fallback)
-    return float(min(max(float(np.median(v)) / ref_depth, lo), hi))
+    return scale_factor(float(np.median(v)) if len(v) >= 16 else None, ref_depth)
 
 
-def for_query(conf: PoseConfig, depth: np.ndarray | None, fallback: float = 1.0) -> PoseConfig:
+def for_query(conf: PoseConfig, depth: np.ndarray | None) -> PoseConfig:
     """``conf`` scaled to this query's range (``depth_scale_factor``); unchanged when its scale is
-    already fixed. ``fallback``: the factor without query depth (e.g. the map's own range)."""
+    already fixed (as the Localizer fixes it to the map's)."""
     if conf.scale is not None:
         return conf
-    return scaled(conf, depth_scale_factor(depth, conf.ref_depth, fallback))
+    return scaled(conf, depth_scale_factor(depth, conf.ref_depth))
 
 
 @dataclass
@@ -256,15 +258,17 @@ def _keyframe_agreement(T_wc: np.ndarray, candidates, support_idx) -> tuple[floa
     return best_d, best_a
 
 
-def confidence_from_evidence(inliers: int, inlier_ratio: float, spread: float, conf: PoseConfig) -> float:
+def confidence_from_evidence(inliers: int, inlier_ratio: float, spread: float, conf: PoseConfig,
+                             min_spread: float | None = None) -> float:
     """A score in [0, 1) that grows with the inlier count, the inlier ratio and the spread.
 
     Each term is 1 - exp(-x / scale) with its scale at the gate threshold, so a pose just at every
     threshold scores about 0.25 and one with three times the evidence on each about 0.86.
+    ``min_spread``: the spread threshold at the inliers' range (None: ``conf.min_spread``).
     """
     a = 1.0 - math.exp(-inliers / max(conf.min_inliers, 1))
     b = 1.0 - math.exp(-inlier_ratio / max(conf.min_inlier_ratio, 1e-6))
-    s = 1.0 - math.exp(-spread / max(conf.min_spread, 1e-6))
+    s = 1.0 - math.exp(-spread / max(conf.min_spread if min_spread is None else min_spread, 1e-6))
     return float(a * b * s)
 
 
@@ -504,27 +508,10 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
             refined = {"icp_shift": shift, "icp_turn": turn, "icp_refined": 0}
             if shift <= conf.icp.max_refine_shift and turn <= conf.icp.max_refine_turn:
                 T_depth = r
-                take, why, e0, e1 = _refinement_verdict(T, r, Xw[inl], uv[inl], intr, conf)
-                refined.update({"refine_why": why, "reprojection_px": e0, "reprojection_refined_px": e1})
-                if take:
-                    refined["T_unrefined"] = T
-                    T = r
-                    refined["icp_refined"] = 1
-                elif conf.refused_refinement in ("pnp", "rotation"):
-                    # the colour image's own pose: the feature inliers' reprojection minimised from
-                    # the depth's pose (which the query depth's other instant does not bias), all
-                    # six degrees ("pnp") or its rotation alone about the depth's camera centre
-                    Tc = (_refine_pnp(r, Xw[inl], uv[inl], intr) if conf.refused_refinement == "pnp"
-                          else colour_rotation(r, Xw[inl], uv[inl], intr))
-                    ec = float(np.median(_reprojection_errors(inv_se3(Tc), Xw[inl], uv[inl], intr)))
-                    refined["reprojection_mixed_px"] = ec
-                    if ec <= e0 * (1.0 + conf.refine_rel) + conf.refine_px:
-                        refined["T_unrefined"] = T
-                        T = Tc
-                        refined["icp_refined"] = 1
-                        refined["refine_why"] = (f"{why}; the colour's {'rotation' if conf.refused_refinement == 'rotation' else 'pose (PnP)'} "
-                                                 f"at the depth's pose: reprojection {e0:.2f} -> {ec:.2f} px")
-
+                T_new, decided = _refined_pose(T, r, Xw[inl], uv[inl], intr, conf)
+                refined.update(decided)
+                if T_new is not T:
+                    refined["T_unrefined"], refined["icp_refined"], T = T, 1, T_new
             else:
                 refined["refine_why"] = (f"refused: it moved the pose {shift:.3f} m / {turn:.1f} deg (more than "
                                          f"{conf.icp.max_refine_shift:.3f} m / {conf.icp.max_refine_turn:.1f} deg)")
@@ -560,23 +547,42 @@ def colour_rotation(T_wc: np.ndarray, Xw: np.ndarray, uv: np.ndarray, intr: Intr
     return se3(R, C)
 
 
-def _refinement_verdict(T_feat, T_ref, Xw, uv, intr: Intrinsics, conf: PoseConfig):
-    """Whether to report the refined pose: (take, why, median reprojection error in px of the
-    feature inliers at the feature pose, the same at the refined pose).
+def _median_reprojection(T_wc, Xw, uv, intr: Intrinsics) -> float:
+    """Median reprojection error (px) of world points ``Xw`` at keypoints ``uv`` for the pose T_wc."""
+    return float(np.median(_reprojection_errors(inv_se3(T_wc), Xw, uv, intr)))
+
+
+def _refined_pose(T_feat, T_ref, Xw, uv, intr: Intrinsics, conf: PoseConfig):
+    """The pose to report after the depth refinement, and what results.jsonl says of it: (pose,
+    {"refine_why", "reprojection_px", "reprojection_refined_px"[, "reprojection_mixed_px"]}).
 
     The reported pose is the colour image's (the frame's timestamp and its keypoints are the
     colour's); a depth image taken a few milliseconds apart while the camera turns pulls the ICP
     refinement towards the depth's instant. The feature inliers' reprojection in the colour image
     is evidence the ICP was not fitted on: the refinement is kept when it leaves that error no
-    worse than ``refine_rel`` of it plus ``refine_px``."""
-    e0 = float(np.median(_reprojection_errors(inv_se3(T_feat), Xw, uv, intr)))
-    e1 = float(np.median(_reprojection_errors(inv_se3(T_ref), Xw, uv, intr)))
+    worse than ``refine_rel`` of it plus ``refine_px``. Otherwise ``refused_refinement`` says what
+    stands instead: the refined centre with the colour's rotation (``colour_rotation``), the
+    reprojection minimised from the refined pose (PnP), or the feature pose, the first two only
+    when they meet the same bound. A map whose poses are the depth camera's (``refine_check`` False)
+    takes the refinement unchecked."""
+    e0, e1 = _median_reprojection(T_feat, Xw, uv, intr), _median_reprojection(T_ref, Xw, uv, intr)
+    out = {"reprojection_px": e0, "reprojection_refined_px": e1}
     if conf.refine_check is False:
-        return True, "taken (the map's poses are the depth camera's: not checked)", e0, e1
+        return T_ref, {**out, "refine_why": "taken (the map's poses are the depth camera's: not checked)"}
     bound = e0 * (1.0 + conf.refine_rel) + conf.refine_px
     if e1 <= bound:
-        return True, f"taken: reprojection {e0:.2f} -> {e1:.2f} px", e0, e1
-    return False, f"refused: reprojection {e0:.2f} -> {e1:.2f} px (> {bound:.2f})", e0, e1
+        return T_ref, {**out, "refine_why": f"taken: reprojection {e0:.2f} -> {e1:.2f} px"}
+    why = f"refused: reprojection {e0:.2f} -> {e1:.2f} px (> {bound:.2f})"
+    if conf.refused_refinement == "kabsch":
+        return T_feat, {**out, "refine_why": why}
+    what = "rotation" if conf.refused_refinement == "rotation" else "pose (PnP)"
+    Tc = colour_rotation(T_ref, Xw, uv, intr) if what == "rotation" else _refine_pnp(T_ref, Xw, uv, intr)
+    ec = _median_reprojection(Tc, Xw, uv, intr)
+    out["reprojection_mixed_px"] = ec
+    if ec <= bound:
+        return Tc, {**out, "refine_why": f"{why}; the colour's {what} at the depth's pose: reprojection "
+                                         f"{e0:.2f} -> {ec:.2f} px"}
+    return T_feat, {**out, "refine_why": why}
 
 
 def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf: PoseConfig, base,
@@ -589,11 +595,11 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     spread = inlier_spread(Pc)
     # the spread the inliers' range asks for (min_spread holds at ref_depth)
     at_range = float(np.median(Pc[:, 2])) / conf.ref_depth if len(Pc) else 1.0
-    conf_spread = replace(conf, min_spread=conf.min_spread * at_range, pnp_min_spread=conf.pnp_min_spread * at_range)
+    min_spread = (conf.min_spread if method == "kabsch" else conf.pnp_min_spread) * at_range
     support_idx, counts = np.unique(ci[inl], return_counts=True)
     support = {cands[c].name: int(k) for c, k in zip(support_idx, counts)}
     d_kf, a_kf = _keyframe_agreement(T, cands, support_idx)
-    confidence = confidence_from_evidence(uniq, ratio, spread, conf_spread)
+    confidence = confidence_from_evidence(uniq, ratio, spread, conf, min_spread=min_spread)
     details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf, "inlier_range": at_range * conf.ref_depth}
     dev = None
     if conf.depth_check and method == "kabsch" and scene.usable:
@@ -609,7 +615,6 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     kab = method == "kabsch"
     min_inl = conf.min_inliers if kab else conf.pnp_min_inliers
     min_ratio = conf.min_inlier_ratio if kab else conf.pnp_min_inlier_ratio
-    min_spread = conf_spread.min_spread if kab else conf_spread.pnp_min_spread
     if uniq < min_inl:
         est.reason = f"low inliers ({uniq} < {min_inl})"
     elif conf.gate == "inliers":

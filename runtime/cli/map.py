@@ -109,7 +109,7 @@ def describe(m) -> str:
 def cmd_calibrate(a) -> int:
     """Calibrate an existing map on its own keyframes (their depth read from the source frames)."""
     from ..localizer import make_local_extractor
-    from ..map_calibration import calibrate_gate, calibrate_map
+    from ..map_calibration import calibrate
     m = load_map(a.map)
     src_path = a.frames or m.header["source"]["path"]
     src = open_frames(src_path, tum_camera=a.tum_camera)
@@ -120,15 +120,11 @@ def cmd_calibrate(a) -> int:
                          f"{missing[0]}); give the frames the map was built from with --frames")
     names = [str(n) for n in m.names]
     h = dict(m.header)
-    if not (h.get("scene") or {}).get("median_depth"):
-        meds = [np.median(d[d > 0]) for d in (byname[n].depth() for n in names[::max(1, len(names) // 50)])
-                if (d > 0).any()]
-        h["scene"] = {"median_depth": round(float(np.median(meds)), 4) if meds else None}
-        m.header = h
-    h["pose_reference"] = calibrate_map(m, lambda k: byname[names[k]].depth(), seed=a.seed, progress=progress)
+    h["scene"] = {"median_depth": m.median_depth()}
+    m.header = h
     f = h["features"]
     extractor = make_local_extractor(f["backend"], max_features=f["max_features"], precision=m.precision)
-    h["pose_gate"] = calibrate_gate(m, lambda k: byname[names[k]].rgbd(), extractor, seed=a.seed, progress=progress)
+    h.update(calibrate(m, lambda k: byname[names[k]], extractor, seed=a.seed, progress=progress))
     write_header(a.map, h)
     print(describe(load_map(a.map)))
     return 0
