@@ -33,9 +33,8 @@ def _time(fn, runs: int, warmup: int = 3) -> np.ndarray:
 
 def bench_xfeat(model_path, weights, image, threads: int = 2, runs: int = 20) -> dict:
     import torch
-
-    from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor
-    from rgbd_reloc.runtime.preprocess import prepare_color
+    from rgbd_reloc.runtime.features.local_onnx import OnnxLocalExtractor
+    from rgbd_reloc.runtime.inference.preprocess import prepare_color
 
     from .xfeat import XFeatDense, load_xfeat
 
@@ -102,8 +101,7 @@ def global_net_from_onnx(onnx_path):
     import onnx
     import torch
     from onnx import numpy_helper
-
-    from rgbd_reloc.runtime.onnx_model import parse_metadata
+    from rgbd_reloc.runtime.inference.onnx_model import parse_metadata
 
     from .global_net import GlobalNet
 
@@ -178,7 +176,7 @@ def torch_network(network: str, onnx_path, xfeat_weights=None, checkpoint=None):
     published XFeat checkpoint; ``global-rgb`` / ``global-depth`` -> ``GlobalNet`` from the training
     checkpoint when one is given (its sha256 should be the model's ``source_sha256``), else rebuilt
     from the ONNX file's initializers (``global_net_from_onnx``)."""
-    from rgbd_reloc.runtime.onnx_model import OnnxModel, sha256_file
+    from rgbd_reloc.runtime.inference.onnx_model import OnnxModel, sha256_file
 
     from .xfeat import XFeatDense, load_xfeat
     if network == "xfeat":
@@ -250,7 +248,7 @@ def torch_runner(network: str, onnx_path, xfeat_weights=None, checkpoint=None) -
 
 class TorchTwins:
     """The export side's half of ``reloc-bench models``: torch eager twins of the shipped networks,
-    handed to ``rgbd_reloc.runtime.bench_models.bench_models(twins=...)`` (the runtime never imports
+    handed to ``rgbd_reloc.runtime.bench.models.bench_models(twins=...)`` (the runtime never imports
     torch or this package)."""
 
     profile = staticmethod(profile_torch)
@@ -268,7 +266,7 @@ class TorchTwins:
         except ImportError as e:
             return {}, f"torch eager rows skipped: torch is not importable here ({e})"
         if xfeat_weights is None:
-            from .onnx_export import shared_dir
+            from .paths import shared_dir
             xfeat_weights = shared_dir() / "weights" / "xfeat" / "xfeat.pt"
         runners, notes = {}, []
         for net in networks:
@@ -284,8 +282,8 @@ class TorchTwins:
 def pair_pose(ex, src, i0: int, gap: int = 10) -> dict:
     """Frames i0 and i0 + gap of ``src``: mutual-NN matches (the runtime's matcher, no ratio test),
     lifted with depth, RANSAC-Kabsch at 3 cm; inliers and error against the ground-truth motion."""
-    from rgbd_reloc.runtime import geometry as g
-    from rgbd_reloc.runtime.matching import match_mutual
+    from rgbd_reloc.runtime.core import geometry as g
+    from rgbd_reloc.runtime.pose.matching import match_mutual
 
     f0, f1 = src[i0], src[i0 + gap]
     a, b = ex(f0.color()), ex(f1.color())
@@ -305,9 +303,9 @@ def pair_report(model_path, src, starts=(0, 300, 600, 900), gap: int = 10, threa
     """Mutual-NN matches, RANSAC-Kabsch inliers and relative-pose error on frame pairs
     (i, i + gap) of ``src``, plus the median dense latency on its first frame; ``backend`` /
     ``precision_hint`` run the network through ``OnnxModel``'s other backend (OpenVINO)."""
-    from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor
-    from rgbd_reloc.runtime.onnx_model import OnnxModel
-    from rgbd_reloc.runtime.preprocess import prepare_color
+    from rgbd_reloc.runtime.features.local_onnx import OnnxLocalExtractor
+    from rgbd_reloc.runtime.inference.onnx_model import OnnxModel
+    from rgbd_reloc.runtime.inference.preprocess import prepare_color
 
     ex = OnnxLocalExtractor(model_path, threads=threads)
     if backend != "onnxruntime":
@@ -329,9 +327,9 @@ def main(argv=None) -> int:
     if argv[:1] == ["models"]:
         from rgbd_reloc.runtime.cli.bench import main as bench_main
         return bench_main(argv, twins=TorchTwins(), prog="python -m rgbd_reloc.export.bench")
-    from rgbd_reloc.runtime.frames import open_frames
+    from rgbd_reloc.runtime.io.frames import open_frames
 
-    from .onnx_export import default_models_dir, shared_dir
+    from .paths import default_models_dir, shared_dir
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default=str(default_models_dir() / "xfeat.onnx"))
     p.add_argument("--weights", default=str(shared_dir() / "weights/xfeat/xfeat.pt"))

@@ -5,7 +5,7 @@
 
 A retrieved keyframe is correct when it lies within 30 cm and 30 degrees of the query's true pose
 (shared/README.md). Descriptors come from the ONNX models through the runtime
-(``GlobalDescriptor``); distances are the Net-AF fusion of ``runtime.retrieval.fused_distances``:
+(``OnnxGlobalDescriptor``); distances are the Net-AF fusion of ``runtime.retrieval.fused_distances``:
 alpha 1 = RGB only, 0 = depth only.
 """
 from __future__ import annotations
@@ -15,15 +15,14 @@ import json
 from pathlib import Path
 
 import numpy as np
-
-from rgbd_reloc.runtime.cli.common import progress
-from rgbd_reloc.runtime.frames import open_frames
-from rgbd_reloc.runtime.global_desc import GlobalDescriptor
+from rgbd_reloc.runtime.core.progress import progress
+from rgbd_reloc.runtime.features.global_onnx import OnnxGlobalDescriptor
+from rgbd_reloc.runtime.io.frames import open_frames
 
 ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
-def describe(model: GlobalDescriptor, src, desc: str = "", cache_dir=None) -> np.ndarray:
+def describe(model: OnnxGlobalDescriptor, src, desc: str = "", cache_dir=None) -> np.ndarray:
     """Descriptors of every frame of ``src``; with ``cache_dir``, kept on disk per (model sha256,
     frame folder) so that a model evaluated again is not run again."""
     import hashlib
@@ -59,7 +58,7 @@ def recall_at(dist: np.ndarray, correct: np.ndarray, ks=(1, 5)) -> dict:
 
 def fused(q_rgb, q_dep, m_rgb, m_dep, alpha: float) -> np.ndarray:
     try:
-        from rgbd_reloc.runtime.retrieval import fused_distances
+        from rgbd_reloc.runtime.retrieval.fusion import fused_distances
         return fused_distances(q_rgb, q_dep, m_rgb, m_dep, alpha)
     except ImportError:  # the runtime's retrieval module not there: the same formula here
         def d(q, m):
@@ -70,9 +69,9 @@ def fused(q_rgb, q_dep, m_rgb, m_dep, alpha: float) -> np.ndarray:
 def _descriptor(model, modality: str, threads):
     """An ONNX global model, or ``thumbnail`` for the runtime's classical baseline."""
     if str(model) == "thumbnail":
-        from rgbd_reloc.runtime.thumbnail import ThumbnailDepth, ThumbnailRGB
+        from rgbd_reloc.runtime.features.thumbnail import ThumbnailDepth, ThumbnailRGB
         return ThumbnailRGB() if modality == "rgb" else ThumbnailDepth()
-    return GlobalDescriptor(model, threads=threads)
+    return OnnxGlobalDescriptor(model, threads=threads)
 
 
 def evaluate_split(split, rgb_model, depth_model, threads: int | None = 2, alphas=ALPHAS,

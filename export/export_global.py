@@ -50,7 +50,7 @@ def _cmd(args) -> int:
 
 
 def add_command(sub) -> None:
-    from .onnx_export import default_models_dir
+    from .paths import default_models_dir
     p = sub.add_parser("global", help="export a trained global branch (global-rgb / global-depth)")
     p.add_argument("--checkpoint", required=True, help="OUT/checkpoint.pt of reloc-train global")
     p.add_argument("--out", default=None, help="output ONNX (default: models/global-<modality>.onnx)")

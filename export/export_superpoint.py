@@ -53,7 +53,7 @@ def _cmd(args) -> int:
 
 
 def add_command(sub) -> None:
-    from .onnx_export import default_models_dir
+    from .paths import default_models_dir
     p = sub.add_parser("superpoint", help="export a SuperPoint checkpoint (either public layout)")
     p.add_argument("--weights", required=True, help="superpoint_v1.pth or a SuperPoint-open state_dict")
     p.add_argument("--layout", choices=["magicleap", "open"], default=None, help="default: detected from the keys")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from rgbd_reloc.runtime.onnx_model import OnnxModel, sha256_file
+from rgbd_reloc.runtime.inference.onnx_model import OnnxModel, sha256_file
 
 FORMAT = "rgbd-reloc-models/1"
 
@@ -77,7 +77,7 @@ def _cmd(args) -> int:
 
 
 def add_command(sub) -> None:
-    from .onnx_export import default_models_dir
+    from .paths import default_models_dir
     p = sub.add_parser("manifest", help="check models/manifest.json against the model files")
     p.add_argument("--models", default=str(default_models_dir()), help="models folder (default: the shipped one)")
     p.set_defaults(func=_cmd)

@@ -1,6 +1,7 @@
-"""``reloc-export``: torch networks -> self-describing ONNX files for the runtime.
+"""The XFeat export: its checkpoint -> a self-describing local-feature ONNX model for the runtime.
 
-Subcommands (each a function ``export_*(..., out) -> Path`` with a thin CLI around it):
+``reloc-export`` (export/cli.py) has one subcommand per export, each a function
+``export_*(..., out) -> Path`` with a thin CLI around it:
 - ``xfeat``: the XFeat checkpoint -> local-feature model (dynamic H/W, multiples of 32).
 - ``global``: a trained global branch checkpoint (``reloc-train global``) -> global-rgb / -depth.
 - ``superpoint``: a SuperPoint checkpoint in either public layout -> local-feature model.
@@ -9,10 +10,7 @@ Subcommands (each a function ``export_*(..., out) -> Path`` with a thin CLI arou
 """
 from __future__ import annotations
 
-import argparse
 import json
-import os
-import sys
 from pathlib import Path
 
 import torch
@@ -53,17 +51,7 @@ def export_xfeat(weights, out, opset: int = OPSET, example_hw=(480, 640)) -> Pat
     return finalize(model, Path(out), meta)
 
 
-def shared_dir() -> Path:
-    """../shared beside the project (or $RELOC_SHARED)."""
-    return Path(os.environ.get("RELOC_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-
-
-def default_models_dir() -> Path:
-    from rgbd_reloc.runtime.onnx_model import models_dir
-    return models_dir()
-
-
-def _cmd_xfeat(args) -> int:
+def cmd_xfeat(args) -> int:
     from .manifest import update_manifest
     from .parity import dense_parity
     out = export_xfeat(args.weights, args.out, opset=args.opset)
@@ -83,48 +71,6 @@ def _cmd_xfeat(args) -> int:
 def _parity_images(frames, n: int = 3) -> list:
     if not frames or not Path(frames).exists():
         return []
-    from rgbd_reloc.runtime.frames import open_frames
+    from rgbd_reloc.runtime.io.frames import open_frames
     src = open_frames(frames)
     return [src[i].color() for i in range(0, min(len(src), 10 * n), 10)]
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="reloc-export", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True)
-    x = sub.add_parser("xfeat", help="export the XFeat local-feature network")
-    x.add_argument("--weights", default=str(shared_dir() / "weights/xfeat/xfeat.pt"),
-                   help="XFeat state_dict (default: ../shared/weights/xfeat/xfeat.pt)")
-    x.add_argument("--out", default=str(default_models_dir() / "xfeat.onnx"), help="output ONNX file")
-    x.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")
-    x.add_argument("--parity-frames", default=str(shared_dir() / "data/7scenes-redkitchen"),
-                   help="frames to measure torch/onnxruntime parity on, recorded in the manifest "
-                        "('' to skip)")
-    x.set_defaults(func=_cmd_xfeat)
-    _add_more_commands(sub)
-    return p
-
-
-def _add_more_commands(sub) -> None:
-    """Subcommands defined in their own modules (global branch, SuperPoint, variants, manifest)."""
-    for modname in ("export_global", "export_superpoint", "quantize", "manifest"):
-        try:
-            mod = __import__(f"rgbd_reloc.export.{modname}", fromlist=["add_command"])
-        except ModuleNotFoundError as e:
-            if e.name == f"rgbd_reloc.export.{modname}":
-                continue
-            raise
-        mod.add_command(sub)
-
-
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"reloc-export: error: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

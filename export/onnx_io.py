@@ -9,8 +9,7 @@ from pathlib import Path
 
 import onnx
 import torch
-
-from rgbd_reloc.runtime.onnx_model import PREFIX
+from rgbd_reloc.runtime.inference.onnx_model import PREFIX
 
 OPSET = 18
 STANDARD_DOMAINS = ("", "ai.onnx")

@@ -1,12 +1,11 @@
 """Parity of an exported ONNX model against its torch module, on inputs made by the runtime's
-own preprocessing (``rgbd_reloc.runtime.preprocess``), so both sides see identical tensors."""
+own preprocessing (``rgbd_reloc.runtime.inference.preprocess``), so both sides see identical tensors."""
 from __future__ import annotations
 
 import numpy as np
 import torch
-
-from rgbd_reloc.runtime.onnx_model import OnnxModel
-from rgbd_reloc.runtime.preprocess import prepare
+from rgbd_reloc.runtime.inference.onnx_model import OnnxModel
+from rgbd_reloc.runtime.inference.preprocess import prepare
 
 
 def reference_input(image: np.ndarray, meta: dict) -> torch.Tensor:

@@ -16,9 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-
-from rgbd_reloc.runtime.onnx_model import PREFIX, parse_metadata
-from rgbd_reloc.runtime.preprocess import prepare
+from rgbd_reloc.runtime.inference.onnx_model import PREFIX, parse_metadata
+from rgbd_reloc.runtime.inference.preprocess import prepare
 
 from .onnx_io import finalize
 
@@ -67,7 +66,7 @@ def to_fp16(src, out) -> Path:
 def calibration_inputs(frames, meta: dict, count: int = 32, seed: int = 0, indices=None) -> list[np.ndarray]:
     """``count`` frames of a folder (of ``indices`` if given), chosen evenly with a seeded offset,
     as network inputs."""
-    from rgbd_reloc.runtime.frames import open_frames
+    from rgbd_reloc.runtime.io.frames import open_frames
     src = open_frames(frames)
     rng = np.random.default_rng(seed)
     pool = list(range(len(src))) if indices is None else list(indices)
@@ -84,8 +83,13 @@ def to_int8(src, out, calib_frames, count: int = 32, seed: int = 0, indices=None
     """A static QDQ int8 copy of ``src`` calibrated on ``count`` frames. ``reduce_range``: 7-bit
     weights, so that the u8 x s8 products of CPUs without VNNI (AVX2 alone, most robot computers)
     cannot saturate their 16-bit pair sums; the full range suits VNNI and AMX machines only."""
-    from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
-                                          quantize_static)
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     model = onnx.load(str(src))

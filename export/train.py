@@ -23,20 +23,53 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 import torch
-
-from rgbd_reloc.runtime.cli.common import progress
-from rgbd_reloc.runtime.frames import open_frames
-from rgbd_reloc.runtime.preprocess import prepare
+from rgbd_reloc.runtime.core.progress import progress
+from rgbd_reloc.runtime.inference.preprocess import prepare
+from rgbd_reloc.runtime.io.frames import open_frames
 
 from .global_net import GlobalNet, make_conf, model_metadata
 from .mining import hardest, mine_pairs, mining_thresholds
 from .netvlad import kmeans
 
 SEED_RECIPE = {"margin": 0.7, "negatives": 10, "lr": 1e-4, "batch": 32, "epochs": 10}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How a global branch is trained (the seed's recipe by default, ``SEED_RECIPE``)."""
+    modality: str = "rgb"                  # rgb | depth
+    conf_name: str | None = None           # named network conf (global_net.CONFS; None: the modality's)
+    epochs: int = SEED_RECIPE["epochs"]    # 0: the k-means initialisation only
+    batch: int = SEED_RECIPE["batch"]      # anchors per step
+    lr: float = SEED_RECIPE["lr"]
+    margin: float = SEED_RECIPE["margin"]
+    negatives: int = SEED_RECIPE["negatives"]   # hardest negatives per anchor
+    seed: int = 0
+    whiten: int | None = None              # learned PCA-whitening to this many dims (512-4096)
+    max_frames: int | None = None
+    stride: int = 1                        # every n-th frame
+    height: int | None = None              # input size (None: the conf's)
+    width: int | None = None
+    chunk: int = 48                        # frames per forward pass (memory bound)
+    positive: str = "random"               # which pose-positive an anchor is paired with (mining.hardest)
+    imagenet: str | None = None            # a torchvision ResNet-18 ImageNet state_dict to start from
+    xfeat_weights: str | None = None       # the XFeat checkpoint of the xfeat backbone
+
+    def __post_init__(self):
+        if self.modality not in ("rgb", "depth"):
+            raise ValueError(f"modality must be rgb or depth, got {self.modality!r}")
+        if self.whiten is not None and not 512 <= int(self.whiten) <= 4096:
+            raise ValueError(f"whiten must lie in 512..4096, got {self.whiten}")
+        if self.positive not in ("random", "nearest"):
+            raise ValueError(f"positive must be random or nearest, got {self.positive!r}")
+        for k in ("epochs", "batch", "negatives", "stride", "chunk"):
+            if int(getattr(self, k)) < (0 if k == "epochs" else 1):
+                raise ValueError(f"{k} must be at least {0 if k == 'epochs' else 1}, got {getattr(self, k)}")
 
 
 def scene_key(frames_dir) -> str:
@@ -168,13 +201,16 @@ def _rng_state() -> dict:
     return {"torch": torch.get_rng_state()}
 
 
-def train_global(frames, out_dir, modality: str = "rgb", conf_name: str | None = None, epochs: int = 10,
-                 batch: int = 32, lr: float = 1e-4, margin: float = 0.7, negatives: int = 10, seed: int = 0,
-                 xfeat_weights=None, resume: bool = False, whiten: int | None = None,
-                 max_frames: int | None = None, stride: int = 1, height: int | None = None,
-                 width: int | None = None, chunk: int = 48, imagenet=None, positive: str = "random",
-                 log=print) -> Path:
-    """Train (or resume) a global branch; returns the checkpoint path ``out_dir/checkpoint.pt``."""
+def train_global(frames, out_dir, config: TrainConfig | None = None, *, resume: bool = False, log=print,
+                 **changes) -> Path:
+    """Train (or resume) a global branch; returns the checkpoint path ``out_dir/checkpoint.pt``.
+
+    ``config`` (None: ``TrainConfig()``) with ``changes`` applied field by field."""
+    c = replace(config or TrainConfig(), **changes)
+    modality, conf_name, epochs, batch, lr, margin = c.modality, c.conf_name, c.epochs, c.batch, c.lr, c.margin
+    negatives, seed, xfeat_weights, whiten, max_frames, stride = (c.negatives, c.seed, c.xfeat_weights, c.whiten,
+                                                                   c.max_frames, c.stride)
+    height, width, chunk, imagenet, positive = c.height, c.width, c.chunk, c.imagenet, c.positive
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / "checkpoint.pt"
@@ -286,7 +322,7 @@ def load_checkpoint(path, xfeat_weights=None) -> tuple[GlobalNet, dict]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .onnx_export import shared_dir
+    from .paths import shared_dir
     p = argparse.ArgumentParser(prog="reloc-train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -323,14 +359,11 @@ def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
-    if a.whiten is not None and not 512 <= a.whiten <= 4096:
-        print("reloc-train: error: --whiten must lie in 512..4096", file=sys.stderr)
-        return 2
     try:
+        conf = TrainConfig(**{f.name: getattr(a, "conf" if f.name == "conf_name" else f.name)
+                              for f in fields(TrainConfig)})
         t = time.time()
-        ck = train_global(a.frames, a.out, a.modality, a.conf, a.epochs, a.batch, a.lr, a.margin, a.negatives,
-                          a.seed, a.xfeat_weights, a.resume, a.whiten, a.max_frames, a.stride, a.height,
-                          a.width, a.chunk, a.imagenet, a.positive)
+        ck = train_global(a.frames, a.out, conf, resume=a.resume)
     except (FileNotFoundError, ValueError) as e:
         print(f"reloc-train: error: {e}", file=sys.stderr)
         return 2

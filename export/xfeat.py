@@ -16,9 +16,8 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from rgbd_reloc.runtime.inference.onnx_model import sha256_file  # noqa: F401  (one checksum for both sides)
 from torch import nn
-
-from rgbd_reloc.runtime.onnx_model import sha256_file  # noqa: F401  (one checksum for both sides)
 
 CELL = 8          # the keypoint head predicts one of 8x8 positions per cell (or "none")
 DESC_DIM = 64

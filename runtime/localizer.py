@@ -19,153 +19,37 @@ reads the retrieved keyframes' views and prepares their depth for the pose stage
 and the worker then takes half of each descriptor matching; the networks' runtimes, OpenCV and
 NumPy's products release the GIL while they compute. Results are the same as
 sequential; the stage timings then overlap, and ``total`` is the wall time. NumPy's BLAS is held to
-one thread during ``localize`` then: its idle threads spin and took the second core from the
-worker (global-rgb 8.7 -> 17.3 ms beside XFeat, end to end slower than sequential).
+one thread during ``localize`` then: its idle threads spin and take the second core from the
+worker (BENCHMARKS.md, "Code choices").
 """
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .camera import Intrinsics
-from .icp import DepthQuery
-from .mapfile import PRECISIONS, MapMismatchError, RelocMap, check_compatible, load_map
-from .map_calibration import apply_gate, gate_multipliers, keyframe_view
-from .onnx_model import resolve_engine
-from .pose import KeyframeView, PoseConfig, estimate_pose, scale_factor, scaled
-from .retrieval import auto_alpha, query_stats, topk_diverse
-from .search_index import FusedIndex
-
-OPENCV_BACKENDS = ("sift", "asift", "orb")
-ONNX_BACKENDS = ("xfeat", "superpoint")
-BACKENDS = ONNX_BACKENDS + OPENCV_BACKENDS
-GLOBAL_KINDS = ("thumbnail", "netvlad", "hybrid")
-# Retrieved keyframes within 10 cm and 10 degrees of a better-ranked one are passed over: on
-# kitchen-hard with thumbnail descriptors this lifts recall@5 from 76 % to 92 % (BENCHMARKS.md).
-DIVERSITY = (0.10, 10.0)
-# Keyframe views (float32 descriptors, float64 points, small depth, and the ICP target once used)
-# kept between queries, least recently used first out: about 1.7 MB each with the ICP target at
-# 2000 XFeat keypoints, so the default bound costs ~30 MB whatever the map's size.
-VIEW_CACHE = 16
-
-
-# --------------------------------------------------------------------------- model factories
-
-
-def _check_precision(precision: str) -> str:
-    if precision not in PRECISIONS:
-        raise ValueError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
-    return precision
-
-
-def local_model_path(name: str, precision: str = "fp32") -> Path | None:
-    """The installed ONNX file of a learned local backend (models/), or None when it is not installed."""
-    from .onnx_model import default_model_path
-    try:
-        return Path(default_model_path(name, _check_precision(precision)))
-    except (ValueError, FileNotFoundError):
-        return None
-
-
-def default_features() -> str:
-    """``xfeat`` when its ONNX model is installed, else OpenCV ``sift``."""
-    return "xfeat" if local_model_path("xfeat") is not None else "sift"
-
-
-def make_local_extractor(name: str, max_features: int = 2000, threads: int | None = None,
-                         precision: str = "fp32", engine: str = "auto"):
-    """A ``LocalExtractor`` by backend name; each carries ``.name`` and ``.sha256`` (None for OpenCV).
-
-    ``precision`` picks the shipped ONNX variant of a learned backend (models/<stem>.<precision>.onnx);
-    ``engine`` runs it: ``auto`` (default: OpenVINO when installed, else onnxruntime),
-    ``onnxruntime`` or ``openvino`` (the optional ``openvino`` extra; ``onnx_model.resolve_engine``).
-    The OpenCV backends have no model and ignore both.
-    """
-    name = name.lower()
-    _check_precision(precision)
-    if name in OPENCV_BACKENDS:
-        from .opencv_features import make_opencv_extractor
-        ex = make_opencv_extractor(name, max_features)
-        if not hasattr(ex, "sha256"):
-            try:
-                ex.sha256 = None
-            except AttributeError:
-                pass
-        return ex
-    if name in ONNX_BACKENDS:
-        path = local_model_path(name, precision)
-        if path is None:
-            raise FileNotFoundError(f"local backend {name!r}: no {precision} ONNX model installed in models/ "
-                                    f"(reloc-export writes it); OpenCV backends need none: {', '.join(OPENCV_BACKENDS)}")
-        from .local_onnx import OnnxLocalExtractor
-        ex = OnnxLocalExtractor(path, top_k=max_features, threads=threads, engine=engine)
-        if getattr(ex, "sha256", None) is None:
-            from .onnx_model import sha256_file
-            sha = getattr(getattr(ex, "model", None), "sha256", None) or sha256_file(path)
-            try:
-                ex.sha256 = sha
-            except AttributeError:
-                pass
-        return ex
-    raise ValueError(f"unknown feature backend {name!r}; one of {', '.join(BACKENDS)}")
-
-
-def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None, precision: str = "fp32",
-                            engine: str = "auto"):
-    """The (rgb, depth) global descriptor pair: ``thumbnail`` (classical), ``netvlad`` (ONNX models/,
-    the ``precision`` variant: fp32, fp16 or int8, run by ``engine``; ``thumbnail`` ignores both), or
-    ``hybrid``: the NetVLAD RGB branch with the classical depth thumbnail (BENCHMARKS.md)."""
-    _check_precision(precision)
-    if kind == "thumbnail":
-        from .thumbnail import ThumbnailDepth, ThumbnailRGB
-        return ThumbnailRGB(), ThumbnailDepth()
-    if kind == "netvlad":
-        from .global_desc import GlobalDescriptor
-        from .onnx_model import default_model_path
-        # default_model_path names the missing file and how to regenerate it.
-        return tuple(GlobalDescriptor(default_model_path(k, precision), threads=threads, engine=engine)
-                     for k in ("global-rgb", "global-depth"))
-    if kind == "hybrid":
-        from .global_desc import GlobalDescriptor
-        from .onnx_model import default_model_path
-        from .thumbnail import ThumbnailDepth
-        return (GlobalDescriptor(default_model_path("global-rgb", precision), threads=threads, engine=engine),
-                ThumbnailDepth())
-    raise ValueError(f"unknown global descriptor {kind!r}; one of {', '.join(GLOBAL_KINDS)}")
-
-
-def default_global() -> str:
-    """``hybrid`` (NetVLAD RGB + depth thumbnail) when the ONNX RGB branch is installed, else ``thumbnail``.
-
-    Against ``netvlad`` (both branches learned) on the kitchen protocols, alpha auto: the same full
-    success on kitchen-easy, -hard, -im, -dark, one point more on -black and 86 % against 71 % on
-    -nocolor, where retrieval rests on the depth branch (BENCHMARKS.md)."""
-    from .onnx_model import default_model_path
-    try:
-        default_model_path("global-rgb")
-    except (FileNotFoundError, ValueError):
-        return "thumbnail"
-    return "hybrid"
-
-
-# --------------------------------------------------------------------------- the API
-
-
-def usable_cores() -> int:
-    """CPU cores this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
+from .config import LocalizerConfig, localizer_config
+from .core.camera import Intrinsics
+from .core.cpu import usable_cores
+from .core.errors import InputError, MismatchError
+from .features.base import GlobalDescriptor, LocalExtractor
+from .features.factory import make_global_descriptors, make_local_extractor
+from .inference.onnx_model import resolve_engine
+from .map.format import RelocMap, check_compatible, load_map
+from .pose.config import PoseConfig, scale_factor, scaled
+from .pose.estimate import estimate_pose
+from .pose.gate import apply_gate, gate_multipliers
+from .pose.icp import DepthQuery
+from .pose.view import KeyframeView, keyframe_view
+from .retrieval.alpha import auto_alpha, query_stats
+from .retrieval.fusion import topk_diverse
+from .retrieval.index import FusedIndex
 
 
 def _count(x) -> int:
@@ -213,34 +97,32 @@ class LocalizationResult:
 class Localizer:
     """Relocalizes RGB-D frames in one map. Build with ``from_map``; call ``localize`` per frame."""
 
-    def __init__(self, rmap: RelocMap, extractor, global_rgb, global_depth, alpha=0.5, topk: int = 5,
-                 pose_config: PoseConfig | None = None, search: str = "auto",
-                 diversity: tuple[float, float] | None = DIVERSITY, view_cache: int = VIEW_CACHE,
-                 precision: str | None = None, parallel: bool | None = None):
-        if not (alpha == "auto" or (isinstance(alpha, (int, float)) and 0.0 <= float(alpha) <= 1.0)):
-            raise ValueError(f"alpha must be 'auto' or a number in [0, 1], got {alpha!r}")
-        if int(topk) < 1:
-            raise ValueError(f"topk must be at least 1, got {topk}")
+    def __init__(self, rmap: RelocMap, extractor: LocalExtractor, global_rgb: GlobalDescriptor,
+                 global_depth: GlobalDescriptor, config: LocalizerConfig | None = None, **changes):
+        """A localizer over an opened map and its extractors (``from_map`` makes them from the map's
+        header). ``config`` and ``changes`` as ``from_map``; ``config.precision`` None: the map's."""
+        config = localizer_config(config, **changes)
+        self.config = config
         self.map = rmap
         self.extractor = extractor
         self.global_rgb, self.global_depth = global_rgb, global_depth
-        self.topk = int(topk)
+        self.topk = int(config.topk)
         self.calibration = rmap.header.get("fusion", {}).get("auto")
-        if alpha == "auto" and not self.calibration:
-            raise MapMismatchError(f"{rmap.path}: alpha 'auto' needs the map's calibration, and this map has none "
-                                   "(rebuild it without --no-calibrate)")
-        self.alpha = alpha
+        if config.alpha == "auto" and not self.calibration:
+            raise MismatchError(f"{rmap.path}: alpha 'auto' needs the map's calibration, and this map has none "
+                                "(rebuild it without --no-calibrate)")
+        self.alpha = config.alpha
         # The pose stage pools as many candidates as are retrieved.
-        self.pose_config = replace(pose_config if pose_config is not None else PoseConfig(), topk=self.topk)
+        self.pose_config = replace(config.pose, topk=self.topk)
         self.intrinsics = rmap.intrinsics
-        self.precision = precision or rmap.precision
+        self.precision = config.precision or rmap.precision
         self._small = rmap.small_intrinsics
         # the map's own range over the pose stage's reference range: the tolerances' scale for a
         # query without depth, and the scale of the retrieval's diversity radius
         self.map_scale = map_scale(rmap, self.pose_config.ref_depth)
         if self.pose_config.scale is None:
             self.pose_config = scaled(self.pose_config, self.map_scale)
-        # which instant the map's poses are (map_calibration): the depth camera's -> report the
+        # which instant the map's poses are (mapping.calibrate): the depth camera's -> report the
         # refined pose without the colour check; the colour camera's, or not known -> check it
         self.pose_reference = (rmap.header.get("pose_reference") or {}).get("instant")
         if self.pose_config.refine_check is None:
@@ -248,16 +130,17 @@ class Localizer:
         # the gate as the map's own keyframes made it (never looser than the shipped one)
         if self.pose_config.gate == "full":
             self.pose_config = apply_gate(self.pose_config, gate_multipliers(rmap.header))
+        diversity = config.diversity
         self.diversity = None if diversity is None else (float(diversity[0]) * self.map_scale, float(diversity[1]))
         # Retrieval reads every keyframe's global descriptors and pose per query: these stay the
         # map's memory-mapped float32 arrays (no copy). A keyframe's local features, points and
         # depth are read only when it is retrieved, into a bounded cache of views (``view``).
         self._poses = np.asarray(rmap.T_wc, dtype=np.float64)
-        self.index = FusedIndex(np.asarray(rmap.global_rgb), np.asarray(rmap.global_depth), backend=search)
-        self.view_cache = max(int(view_cache), self.topk)
+        self.index = FusedIndex(np.asarray(rmap.global_rgb), np.asarray(rmap.global_depth), backend=config.search)
+        self.view_cache = max(int(config.view_cache), self.topk)
         self._views: OrderedDict[int, KeyframeView] = OrderedDict()
         self._lock = threading.Lock()
-        self.parallel = (usable_cores() >= 2) if parallel is None else bool(parallel)
+        self.parallel = (usable_cores() >= 2) if config.parallel is None else bool(config.parallel)
         self._worker: ThreadPoolExecutor | None = None
         # what runs the ONNX models: the engine of the first of them (None when all are classical)
         models = [getattr(x, "model", None) for x in (extractor, global_rgb, global_depth)]
@@ -282,41 +165,33 @@ class Localizer:
         return v
 
     @classmethod
-    def from_map(cls, map_path, features: str | None = None, alpha=0.5, topk: int = 5, threads: int | None = None,
-                 pose_config: PoseConfig | None = None, max_features: int | None = None,
-                 search: str = "auto", diversity: tuple[float, float] | None = DIVERSITY,
-                 precision: str | None = None, view_cache: int = VIEW_CACHE,
-                 engine: str = "auto", parallel: bool | None = None) -> "Localizer":
+    def from_map(cls, map_path, config: LocalizerConfig | None = None, **changes) -> "Localizer":
         """Load a map and the models it was built with; refuse it if the installed models differ.
 
-        ``features`` must name the backend the map was built with (None: take the map's).
-        ``precision`` (fp32, fp16, int8) picks the shipped ONNX variants; None takes the map's
-        (its header's ``precision``); another than the map was built with is refused.
-        ``engine`` runs the ONNX models: ``auto`` (default: OpenVINO when the optional extra is
-        installed, else onnxruntime), ``onnxruntime`` or ``openvino`` (the same files, f32 inference,
-        so the same map serves both); ``.engine`` says which ran.
-        ``diversity`` = (metres, degrees): retrieved keyframes closer than this to a better-ranked
-        one are passed over (``retrieval.topk_diverse``); None keeps the plain top-k.
-        ``parallel``: local features in a worker thread beside retrieval (module doc); None: when
-        the process may use two or more cores.
+        ``config`` (None: ``LocalizerConfig()``) with ``changes`` applied, field by field
+        (``Localizer.from_map(path, alpha="auto", topk=5)``). Of its fields: ``features`` must name
+        the backend the map was built with (None: the map's); ``precision`` (fp32, fp16, int8; None:
+        the map's) another than the map's is refused; ``engine`` runs the ONNX models (``auto``:
+        OpenVINO when the optional extra is installed, else onnxruntime; ``.engine`` says which ran);
+        ``diversity`` = (metres, degrees) passes over retrieved keyframes this close to a
+        better-ranked one (``retrieval.fusion.topk_diverse``); ``parallel`` runs the local features
+        in a worker thread beside retrieval (module doc).
         """
+        config = localizer_config(config, **changes)
         rmap = load_map(map_path)
         h = rmap.header
-        precision = _check_precision(precision or rmap.precision)
-        engine = resolve_engine(engine)
+        precision = config.precision or rmap.precision
+        engine = resolve_engine(config.engine)
         backend = h["features"]["backend"]
-        if features is not None and features.lower() != backend:
-            raise MapMismatchError(f"{map_path}: map built with {backend!r} features, asked for {features!r}; "
-                                   f"rebuild it with reloc-map build --features {features}")
-        extractor = make_local_extractor(backend, max_features=max_features or h["features"]["max_features"],
-                                         threads=threads, precision=precision, engine=engine)
-        g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=threads, precision=precision,
+        if config.features is not None and config.features != backend:
+            raise MismatchError(f"{map_path}: map built with {backend!r} features, asked for {config.features!r}; "
+                                f"rebuild it with reloc-map build --features {config.features}")
+        extractor = make_local_extractor(backend, max_features=config.max_features or h["features"]["max_features"],
+                                         threads=config.threads, precision=precision, engine=engine)
+        g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=config.threads, precision=precision,
                                                engine=engine)
-        check_compatible(h, map_path, {"name": extractor.name, "sha256": getattr(extractor, "sha256", None)},
-                         {"name": g_rgb.name, "sha256": g_rgb.sha256}, {"name": g_dep.name, "sha256": g_dep.sha256},
-                         precision=precision)
-        return cls(rmap, extractor, g_rgb, g_dep, alpha=alpha, topk=topk, pose_config=pose_config, search=search,
-                   diversity=diversity, view_cache=view_cache, precision=precision, parallel=parallel)
+        check_compatible(h, map_path, extractor.describe(), g_rgb.describe(), g_dep.describe(), precision=precision)
+        return cls(rmap, extractor, g_rgb, g_dep, replace(config, precision=precision))
 
     # ----------------------------------------------------------------- per frame
 
@@ -326,17 +201,17 @@ class Localizer:
             raise TypeError(f"intrinsics must be an Intrinsics, got {type(intr).__name__}")
         why = intr.implausible()
         if why:
-            raise ValueError(f"query intrinsics refused: {why}")
+            raise InputError(f"query intrinsics refused: {why}")
         color = np.asarray(color_bgr)
         if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
-            raise ValueError(f"colour must be HxWx3 uint8 BGR, got {color.dtype} {color.shape}")
+            raise InputError(f"colour must be HxWx3 uint8 BGR, got {color.dtype} {color.shape}")
         if color.shape[:2] != (intr.height, intr.width):
-            raise ValueError(f"colour is {color.shape[1]}x{color.shape[0]}, intrinsics say {intr.width}x{intr.height}")
+            raise InputError(f"colour is {color.shape[1]}x{color.shape[0]}, intrinsics say {intr.width}x{intr.height}")
         W, H = self.intrinsics.width, self.intrinsics.height
         if (intr.width, intr.height) == (W, H):
             return color, intr
         if abs(intr.width / intr.height - W / H) > 0.01 * W / H:
-            raise ValueError(f"query is {intr.width}x{intr.height}, the map's frames are {W}x{H}: the aspect "
+            raise InputError(f"query is {intr.width}x{intr.height}, the map's frames are {W}x{H}: the aspect "
                              "ratios differ, so the query cannot be rescaled to the map; rebuild the map "
                              "with frames of this camera")
         color = cv2.resize(color, (W, H), interpolation=cv2.INTER_AREA if intr.width > W else cv2.INTER_LINEAR)
@@ -349,9 +224,9 @@ class Localizer:
             return None
         depth = np.asarray(depth_m)
         if depth.ndim != 2 or depth.shape != (intr.height, intr.width):
-            raise ValueError(f"depth must be HxW like the colour ({intr.width}x{intr.height}), got shape {depth.shape}")
+            raise InputError(f"depth must be HxW like the colour ({intr.width}x{intr.height}), got shape {depth.shape}")
         # NaN, negative and -inf -> 0 in one pass (fmax ignores NaN), +inf -> 0 where there is any:
-        # 0.20 ms at 640x480 against 1.32 ms with nan_to_num and a masked assignment
+        # several times faster than nan_to_num and a masked assignment (BENCHMARKS.md, "Code choices")
         depth = np.fmax(depth.astype(np.float32, copy=False), np.float32(0.0))
         inf = np.isinf(depth)
         if inf.any():

@@ -7,12 +7,13 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
-
-from rgbd_reloc.runtime.frames import open_frames
-from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error
+from rgbd_reloc.runtime.core.errors import MismatchError
+from rgbd_reloc.runtime.core.geometry import rotation_error_deg, translation_error
+from rgbd_reloc.runtime.inference.onnx_model import resolve_engine
+from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.localizer import Localizer
-from rgbd_reloc.runtime.mapfile import MapMismatchError, build_map
-from rgbd_reloc.runtime.onnx_model import resolve_engine
+from rgbd_reloc.runtime.mapping.build import build_map
+from tolerances import SAME_POSE_ATOL
 
 MAP_IDX = range(0, 150, 5)      # 30 keyframes
 QUERY_IDX = range(2, 150, 15)   # 10 queries, each 2 frames from a keyframe (kitchen-easy's spacing)
@@ -86,7 +87,7 @@ def test_bad_input_is_refused_clearly(kitchen, localizer):
             localizer.localize(q.color(), q.depth(), bad)
     with pytest.raises(ValueError, match="alpha"):
         Localizer.from_map(kitchen[1], alpha=2.0)
-    with pytest.raises(MapMismatchError, match="xfeat"):
+    with pytest.raises(MismatchError, match="xfeat"):
         Localizer.from_map(kitchen[1], features="orb")
 
 
@@ -130,7 +131,7 @@ def test_same_answer_from_another_thread(kitchen, localizer):
     th.start()
     th.join()
     assert a.ok and out["r"].ok
-    np.testing.assert_allclose(out["r"].pose, a.pose, atol=1e-9)   # seeded: the same frame, the same pose
+    np.testing.assert_allclose(out["r"].pose, a.pose, atol=SAME_POSE_ATOL)   # seeded: the same frame, the same pose
 
 
 def test_openvino_engine_gives_the_onnxruntime_poses(kitchen, localizer):
@@ -186,7 +187,7 @@ def test_localize_frame_gives_localize_s_answers_and_times_the_decode(kitchen, t
     its features while the depth is decoded): the poses of localize() on the decoded arrays, with
     'decode' within 'total'; a frame whose colour file is gone raises the reader's error."""
 
-    from rgbd_reloc.runtime.frames import FrameFormatError
+    from rgbd_reloc.runtime.core.errors import FrameError
     src, path = kitchen
     for parallel in (True, False):
         loc = Localizer.from_map(path, alpha="auto", topk=3, parallel=parallel)
@@ -196,12 +197,12 @@ def test_localize_frame_gives_localize_s_answers_and_times_the_decode(kitchen, t
                 a = loc.localize(q.color(), q.depth(), q.intrinsics)
                 b = loc.localize_frame(q)
                 assert a.ok and b.ok and a.retrieved == b.retrieved and a.inliers == b.inliers
-                np.testing.assert_allclose(b.pose, a.pose, atol=1e-9)
+                np.testing.assert_allclose(b.pose, a.pose, atol=SAME_POSE_ATOL)
                 assert 0 < b.timings["decode"] < b.timings["total"] and "decode" not in a.timings
             # the colour file missing: the reader's error, from the worker or from here
             q = src[QUERY_IDX[0]]
             gone = replace(q, color_path=tmp_path / "missing.png")
-            with pytest.raises(FrameFormatError, match="not found"):
+            with pytest.raises(FrameError, match="not found"):
                 loc.localize_frame(gone)
             assert loc.localize_frame(q).ok                  # and the next frame is fine
         finally:

@@ -16,11 +16,11 @@ import textwrap
 
 import numpy as np
 import pytest
-
-from rgbd_reloc.runtime.frames import open_frames
+from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.localizer import Localizer
-from rgbd_reloc.runtime.mapfile import build_map, load_map, read_rows
-from rgbd_reloc.runtime.pose import KeyframeView
+from rgbd_reloc.runtime.map.format import load_map, read_rows
+from rgbd_reloc.runtime.mapping.build import build_map
+from rgbd_reloc.runtime.pose.view import KeyframeView
 
 MAP_IDX = range(0, 150, 5)          # 30 keyframes
 QUERY_IDX = (2, 33, 61, 88, 117, 146)
@@ -54,7 +54,7 @@ def _eager_views(path) -> list[KeyframeView]:
     out = []
     for k in range(len(m)):
         a, b = int(m.kp_offsets[k]), int(m.kp_offsets[k + 1])
-        from rgbd_reloc.runtime.features import Features
+        from rgbd_reloc.runtime.features.base import Features
         feats = Features(m.keypoints[a:b], m.descriptors[a:b].astype(np.float32), m.scores[a:b])
         out.append(KeyframeView(str(m.names[k]), np.asarray(m.T_wc[k]), feats, m.points_w[a:b].astype(np.float64),
                                 m.valid[a:b].astype(bool), m.depth_small[k].astype(np.float32) / 1000.0, small))
@@ -107,8 +107,8 @@ def test_views_are_read_on_demand_and_not_through_the_mapping(kitchen):
 
 _CHILD = textwrap.dedent("""
     import json, sys
-    from rgbd_reloc.runtime.bench_latency import rss_mib
-    from rgbd_reloc.runtime.frames import open_frames
+    from rgbd_reloc.runtime.bench.latency import rss_mib
+    from rgbd_reloc.runtime.io.frames import open_frames
     from rgbd_reloc.runtime.localizer import Localizer
     map_path, frames, idx, eager = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), sys.argv[4] == "eager"
     loc = Localizer.from_map(map_path, alpha="auto", threads=2, **({"view_cache": 10**6} if eager else {}))

@@ -11,14 +11,16 @@ import shutil
 
 import numpy as np
 import pytest
-
 from rgbd_reloc.runtime.cli.map import main as map_main
 from rgbd_reloc.runtime.cli.run import main as run_main
-from rgbd_reloc.runtime.cli.run import resolve_map
-from rgbd_reloc.runtime.frames import FrameWriter, open_frames
-from rgbd_reloc.runtime.localizer import Localizer, make_global_descriptors, make_local_extractor
-from rgbd_reloc.runtime.mapfile import MapMismatchError, build_map, load_map
-from rgbd_reloc.runtime.onnx_model import default_model_path, sha256_file
+from rgbd_reloc.runtime.core.errors import MismatchError
+from rgbd_reloc.runtime.features.factory import make_global_descriptors, make_local_extractor
+from rgbd_reloc.runtime.inference.onnx_model import default_model_path, sha256_file
+from rgbd_reloc.runtime.io.frames import FrameWriter, open_frames
+from rgbd_reloc.runtime.localizer import Localizer
+from rgbd_reloc.runtime.map.format import load_map
+from rgbd_reloc.runtime.mapping.build import build_map
+from rgbd_reloc.runtime.mapping.cache import resolve_map
 
 MAP_IDX = range(0, 40, 5)      # 8 keyframes
 QUERY_IDX = (2, 17)
@@ -52,7 +54,7 @@ def test_int8_map_opens_with_int8_and_is_refused_by_fp32(int8_map):
     q = src[QUERY_IDX[0]]
     assert loc.localize(q.color(), q.depth(), q.intrinsics).ok
     assert Localizer.from_map(path, precision="int8").precision == "int8"
-    with pytest.raises(MapMismatchError, match=r"built with the int8 models.*--precision int8"):
+    with pytest.raises(MismatchError, match=r"built with the int8 models.*--precision int8"):
         Localizer.from_map(path, precision="fp32")
     with pytest.raises(ValueError, match="unknown precision"):
         Localizer.from_map(path, precision="int4")
@@ -66,7 +68,7 @@ def test_map_without_recorded_precision_is_named_from_its_hashes(int8_map, tmp_p
     del h["precision"]
     (old / "header.json").write_text(json.dumps(h))
     # Taken as fp32 (maps from before precision was recorded), its int8 hashes say what it is.
-    with pytest.raises(MapMismatchError, match=r"--precision int8"):
+    with pytest.raises(MismatchError, match=r"--precision int8"):
         Localizer.from_map(old)
 
 

@@ -16,8 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-
-from rgbd_reloc.runtime.cli.common import progress
+from rgbd_reloc.runtime.core.progress import progress
 
 from .scene import CONFS, build_scene, make_config, render_scene
 

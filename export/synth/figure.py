@@ -5,8 +5,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from rgbd_reloc.runtime.illumination import dark_modify, seed_modify
+from rgbd_reloc.runtime.io.illumination import dark_modify, seed_modify
 
 from .scene import build_scene
 

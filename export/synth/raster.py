@@ -15,8 +15,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from rgbd_reloc.runtime.camera import Intrinsics
+from rgbd_reloc.runtime.core.camera import Intrinsics
 
 from .scene_model import Scene
 

@@ -27,13 +27,12 @@ from typing import Iterator
 
 import cv2
 import numpy as np
+from rgbd_reloc.runtime.core.camera import Intrinsics
+from rgbd_reloc.runtime.io.frames import FrameWriter, open_frames
 
-from rgbd_reloc.runtime.camera import Intrinsics
-from rgbd_reloc.runtime.frames import FrameWriter, open_frames
-
+from .handheld import HandHeld, sweep_loop, turn_in_place
 from .noise import DepthNoise, NoiseBank, add_color_noise, apply_depth_noise, image_motion, motion_blur
 from .raster import Renderer
-from .handheld import HandHeld, sweep_loop, turn_in_place
 from .room import make_room
 from .trajectory import LoopPath, map_path, query_path
 
@@ -246,7 +245,7 @@ def render_scene(out_dir, seed: int = 0, conf: str | SceneConfig = "default", pr
 
     ``conf`` names a configuration in ``CONFS`` (or is a ``SceneConfig``); keywords override its
     fields, e.g. ``render_scene(out, seed=3, map_frames=200, queries=2, depth_noise=None)``.
-    ``progress`` wraps the frame iterator (e.g. ``rgbd_reloc.runtime.cli.common.progress``).
+    ``progress`` wraps the frame iterator (e.g. ``rgbd_reloc.runtime.core.progress.progress``).
     A directory already complete for the same seed and configuration is kept; a partial one is
     continued. Returns ``{"map": Path, "query": Path, ...}``.
     """

@@ -22,7 +22,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from rgbd_reloc.runtime.frames import FrameWriter, open_frames
+from rgbd_reloc.runtime.io.frames import FrameWriter, open_frames
 
 from .noise import DepthNoise
 from .scene import QUERY_KINDS, SceneConfig, make_config, render_scene

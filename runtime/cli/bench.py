@@ -31,6 +31,9 @@ import shlex
 import sys
 from pathlib import Path
 
+from ..core.errors import FrameError, InputError
+from .options import cache_options, run_cli, threads_options
+
 
 def markdown_table(rows: list[dict]) -> str:
     if not rows:
@@ -42,7 +45,7 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def cmd_scale(a) -> int:
-    from ..bench_scale import bench_scale
+    from ..bench.scale import bench_scale
     sizes = tuple(int(s) for s in a.sizes.split(","))
     dim = tuple(int(x) for x in a.dim.split(","))
     ivf = [tuple(int(v) for v in x.split(":")) for x in a.ivf_settings.split(",")] if a.ivf_settings else None
@@ -52,14 +55,14 @@ def cmd_scale(a) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"scale": rows}, indent=1) + "\n")
     if a.plot:
-        from ..bench_plot import plot_scale
+        from ..bench.plot import plot_scale
         plot_scale(rows, a.plot)
     return 0
 
 
 def cmd_latency(a) -> int:
-    from ..bench_latency import run_configs, stage_table
-    from .run import default_cache_dir, resolve_map
+    from ..bench.latency import run_configs, stage_table
+    from ..mapping.cache import default_cache_dir, resolve_map
     feats = a.features.split(",")
     threads = [int(t) or None for t in a.threads.split(",")]
     engines = a.engine.split(",")
@@ -71,8 +74,7 @@ def cmd_latency(a) -> int:
     modes = {"auto": None, "1": True, "on": True, "0": False, "off": False}
     bad = [v for v in a.parallel.split(",") if v not in modes]
     if bad:
-        print(f"--parallel takes auto, on, off (comma-separated), got {', '.join(bad)}", file=sys.stderr)
-        return 2
+        raise InputError(f"--parallel takes auto, on, off (comma-separated), got {', '.join(bad)}")
     parallel = [modes[v] for v in a.parallel.split(",")]
     configs = [{"features": f, "threads": t, "alpha": a.alpha, "topk": a.topk, "engine": e, "precision": p,
                 "parallel": par}
@@ -82,23 +84,21 @@ def cmd_latency(a) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"latency": rows}, indent=1) + "\n")
     if a.plot:
-        from ..bench_plot import plot_latency
+        from ..bench.plot import plot_latency
         plot_latency(rows, a.plot)
     return 0
 
 
 def cmd_models(a) -> int:
-    from ..bench_models import bench_models, markdown
+    from ..bench.models import bench_models, markdown
     checkpoints = {}
     for spec in a.torch_checkpoint or []:
         kind, sep, path = spec.partition("=")
         if not sep or kind not in ("global-rgb", "global-depth"):
-            print(f"--torch-checkpoint wants global-rgb=PATH or global-depth=PATH, got {spec!r}", file=sys.stderr)
-            return 2
+            raise InputError(f"--torch-checkpoint wants global-rgb=PATH or global-depth=PATH, got {spec!r}")
         checkpoints[kind] = path
     if not Path(a.queries).exists():
-        print(f"{a.queries}: query frame folder not found", file=sys.stderr)
-        return 2
+        raise FrameError(f"{a.queries}: query frame folder not found")
     profile = {"auto": "auto", "all": "all", "off": False}[a.profile]
     command = f"{a.prog} models " + shlex.join(a.argv) if a.argv is not None else None
     res = bench_models(a.queries, networks=a.networks.split(","), precisions=a.precisions.split(","),
@@ -113,25 +113,21 @@ def cmd_models(a) -> int:
 
 
 def cmd_suite(a) -> int:
-    from ..bench_suite import check_alpha, cpu_model, parse_protocol, read_suite, run_suite, select, suite_table
-    from ..pose import POSE_PRESETS
+    from ..bench.suite import check_alpha, cpu_model, parse_protocol, read_suite, run_suite, select, suite_table
+    from ..pose.config import POSE_PRESETS
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
-    try:
-        check_alpha(a.alpha)
-        configs = [c for c in a.configs.split(",") if c]
-        bad = [c for c in configs if c not in POSE_PRESETS]
-        if bad or not configs:
-            raise ValueError(f"--configs takes pose configurations of {', '.join(POSE_PRESETS)}, got {a.configs!r}")
-        protocols = select(read_suite(a.suite), [n for n in (a.protocols or "").split(",") if n]) if a.suite else []
-        protocols += [parse_protocol(s) for s in a.protocol or []]
-        if not protocols:
-            raise ValueError("give SUITE_DIR (a folder with suite.json) or --protocol NAME=MAPDIR:QUERYDIR")
-        names = [p.name for p in protocols]
-        if len(set(names)) != len(names):
-            raise ValueError(f"protocol names must be distinct, got {', '.join(names)}")
-    except (ValueError, FileNotFoundError) as e:
-        print(f"reloc-bench suite: error: {e}", file=sys.stderr)
-        return 2
+    check_alpha(a.alpha)
+    configs = [c for c in a.configs.split(",") if c]
+    bad = [c for c in configs if c not in POSE_PRESETS]
+    if bad or not configs:
+        raise InputError(f"--configs takes pose configurations of {', '.join(POSE_PRESETS)}, got {a.configs!r}")
+    protocols = select(read_suite(a.suite), [n for n in (a.protocols or "").split(",") if n]) if a.suite else []
+    protocols += [parse_protocol(s) for s in a.protocol or []]
+    if not protocols:
+        raise InputError("give SUITE_DIR (a folder with suite.json) or --protocol NAME=MAPDIR:QUERYDIR")
+    names = [p.name for p in protocols]
+    if len(set(names)) != len(names):
+        raise InputError(f"protocol names must be distinct, got {', '.join(names)}")
     out = Path(a.out) if a.out else (Path(a.suite) / "runs" if a.suite else Path("reloc-bench-suite"))
     rows = run_suite(protocols, out, configs=configs, alpha=a.alpha, cache_dir=a.cache_dir, threads=a.threads,
                      limit=a.limit, log=log)
@@ -215,7 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the whole result as JSON here")
     p.set_defaults(fn=cmd_models)
     p = sub.add_parser("suite", help="pose configurations side by side on every protocol of a suite "
-                                     "(reloc-synth suite) and on other map/query pairs")
+                                     "(reloc-synth suite) and on other map/query pairs",
+                       parents=[threads_options(), cache_options()])
     p.add_argument("suite", nargs="?", help="folder with suite.json (reloc-synth suite OUT)")
     p.add_argument("--protocol", action="append", metavar="NAME=MAPDIR:QUERYDIR",
                    help="another protocol (repeatable), e.g. "
@@ -227,8 +224,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", default="0.5", help="Net-AF weight of RGB in [0, 1], or 'auto' (default 0.5)")
     p.add_argument("--out", default=None,
                    help="where the runs go, OUT/<protocol>/<config>-alpha-<alpha> (default SUITE_DIR/runs)")
-    p.add_argument("--cache-dir", default=None, help="map cache folder (default as reloc-run)")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
     p.add_argument("--limit", type=int, default=None, help="only the first N queries of each protocol")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     p.set_defaults(fn=cmd_suite)
@@ -242,7 +237,7 @@ def main(argv=None, twins=None, prog: str = "reloc-bench") -> int:
     a = build_parser().parse_args(argv)
     a.argv = argv[1:] if argv and argv[0] == "models" else None
     a.twins, a.prog = twins, prog
-    return a.fn(a)
+    return run_cli(f"{prog} {a.cmd}" if getattr(a, "cmd", None) else prog, lambda: a.fn(a))
 
 
 if __name__ == "__main__":

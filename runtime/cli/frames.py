@@ -11,8 +11,9 @@ import sys
 
 import numpy as np
 
-from ..frames import FrameFormatError, convert, open_frames
-from .common import progress
+from ..core.progress import progress
+from ..io.frames import convert, open_frames
+from .options import run_cli
 
 
 def cmd_info(a) -> int:
@@ -44,7 +45,7 @@ def cmd_convert(a) -> int:
 
 
 def cmd_illuminate(a) -> int:
-    from ..illumination import illuminate_dir
+    from ..io.illumination import illuminate_dir
     out = illuminate_dir(a.src, a.dst, seed=a.seed, preset=a.preset,
                          progress=lambda it: progress(it, desc="illuminate"))
     print(f"wrote {len(out)} frames to {out.root} (preset {a.preset}, seed {a.seed})")
@@ -78,12 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    a = build_parser().parse_args(argv)
-    try:
-        return a.fn(a)
-    except (FrameFormatError, FileExistsError, FileNotFoundError) as e:
-        print(f"reloc-frames: error: {e}", file=sys.stderr)
-        return 2
+    return run_cli("reloc-frames", lambda: _run(build_parser().parse_args(argv)))
+
+
+def _run(a) -> int:
+    return a.fn(a)
 
 
 if __name__ == "__main__":

@@ -21,10 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..frames import FrameFormatError, open_frames
-from ..localizer import BACKENDS, GLOBAL_KINDS, default_features, default_global
-from ..mapfile import PRECISIONS, MapFormatError, build_map, load_map, write_header
-from .common import progress
+from ..core.errors import FrameError
+from ..core.progress import progress
+from ..features.factory import default_features, default_global
+from ..io.frames import open_frames
+from ..map.format import load_map, write_header
+from ..mapping.build import build_map
+from .options import models_options, run_cli, tum_options
 
 
 def parse_motion(text: str | None):
@@ -108,15 +111,15 @@ def describe(m) -> str:
 
 def cmd_calibrate(a) -> int:
     """Calibrate an existing map on its own keyframes (their depth read from the source frames)."""
-    from ..localizer import make_local_extractor
-    from ..map_calibration import calibrate
+    from ..features.factory import make_local_extractor
+    from ..mapping.calibrate import calibrate
     m = load_map(a.map)
     src_path = a.frames or m.header["source"]["path"]
     src = open_frames(src_path, tum_camera=a.tum_camera)
     byname = {f.name: f for f in src}
     missing = [str(n) for n in m.names if str(n) not in byname]
     if missing:
-        raise ValueError(f"{src_path}: {len(missing)} of the map's {len(m)} keyframes are not there (first: "
+        raise FrameError(f"{src_path}: {len(missing)} of the map's {len(m)} keyframes are not there (first: "
                          f"{missing[0]}); give the frames the map was built from with --frames")
     names = [str(n) for n in m.names]
     h = dict(m.header)
@@ -139,32 +142,23 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="reloc-map", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("build", help="build a map folder from posed frames")
+    p = sub.add_parser("build", help="build a map folder from posed frames",
+                       parents=[models_options(precision_default="fp32"), tum_options()])
     p.add_argument("frames", help="frame directory with poses (native, TUM RGB-D or 7-Scenes)")
     p.add_argument("--out", required=True, type=Path, help="map folder to write (replaced if it is a map)")
-    p.add_argument("--features", choices=BACKENDS, default=None,
-                   help="local feature backend (default: xfeat when its ONNX model is installed, else sift)")
-    p.add_argument("--global", dest="global_desc", choices=GLOBAL_KINDS, default=None,
-                   help="global descriptors: hybrid (NetVLAD RGB + depth thumbnail; the default when the ONNX RGB "
-                        "branch is installed), netvlad (both learned), thumbnail (classical)")
     p.add_argument("--max-features", type=int, default=2000, help="keypoints per keyframe (default 2000)")
-    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
-                   help="ONNX model variants to build with: models/<stem>.<precision>.onnx (default fp32)")
     p.add_argument("--keyframe-motion", type=parse_motion, default=None, metavar="METRES,DEGREES",
                    help="keep a frame only when it moved this far or turned this much from the last kept one "
                         "(default: keep every frame)")
-    p.add_argument("--tum-camera", choices=["fr1", "fr2", "fr3"], default=None,
-                   help="TUM layout without intrinsics.json: the published freiburg camera (default: from the name)")
     p.add_argument("--skip-unposed", action="store_true", help="leave out frames without a pose instead of refusing")
     p.add_argument("--no-calibrate", action="store_true", help="skip the auto-alpha calibration")
     p.add_argument("--calib-frames", type=int, default=40, help="keyframes degraded for the calibration (default 40)")
     p.add_argument("--seed", type=int, default=0, help="seed of the calibration's random choices (default 0)")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
     p.set_defaults(fn=cmd_build)
-    p = sub.add_parser("calibrate", help="calibrate an existing map's pose reference and gate on its own keyframes")
+    p = sub.add_parser("calibrate", help="calibrate an existing map's pose reference and gate on its own keyframes",
+                       parents=[tum_options()])
     p.add_argument("map", type=Path)
     p.add_argument("--frames", default=None, help="the frames it was built from (default: the header's source path)")
-    p.add_argument("--tum-camera", choices=["fr1", "fr2", "fr3"], default=None)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(fn=cmd_calibrate)
     p = sub.add_parser("info", help="describe a map folder")
@@ -174,12 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    a = build_parser().parse_args(argv)
-    try:
-        return a.fn(a)
-    except (FrameFormatError, MapFormatError, ValueError, FileNotFoundError, FileExistsError) as e:
-        print(f"reloc-map: error: {e}", file=sys.stderr)
-        return 2
+    return run_cli("reloc-map", lambda: _run(build_parser().parse_args(argv)))
+
+
+def _run(a) -> int:
+    return a.fn(a)
 
 
 if __name__ == "__main__":

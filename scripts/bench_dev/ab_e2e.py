@@ -49,8 +49,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args(argv)
 
-    from rgbd_reloc.runtime.frames import open_frames
-    from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error
+    from rgbd_reloc.runtime.core.geometry import rotation_error_deg, translation_error
+    from rgbd_reloc.runtime.io.frames import open_frames
     from rgbd_reloc.runtime.localizer import Localizer
 
     with tempfile.TemporaryDirectory() as tmp:

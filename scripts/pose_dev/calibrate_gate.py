@@ -28,11 +28,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from oracle_eval import build_views, make_extractor, parse_set  # noqa: E402
-
-from rgbd_reloc.runtime.frames import open_frames  # noqa: E402
-from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error  # noqa: E402
-from rgbd_reloc.runtime.illumination import dark_modify  # noqa: E402
-from rgbd_reloc.runtime.pose import PoseConfig, estimate_pose, with_overrides  # noqa: E402
+from rgbd_reloc.runtime.core.geometry import rotation_error_deg, translation_error  # noqa: E402
+from rgbd_reloc.runtime.io.frames import open_frames  # noqa: E402
+from rgbd_reloc.runtime.io.illumination import dark_modify  # noqa: E402
+from rgbd_reloc.runtime.pose.config import PoseConfig, with_overrides
+from rgbd_reloc.runtime.pose.estimate import estimate_pose  # noqa: E402
 
 OPEN_GATE = dict(min_correspondences=4, min_inliers=3, min_inlier_ratio=0.0, min_spread=0.0, max_rmse=1.0,
                  pnp_min_inliers=4, pnp_min_inlier_ratio=0.0, pnp_min_spread=0.0, pnp_max_rmse_px=100.0,

@@ -15,13 +15,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
-
-from rgbd_reloc.runtime.frames import open_frames
-from rgbd_reloc.runtime.geometry import inv_se3, lift_keypoints, rotation_error_deg, translation_error
-from rgbd_reloc.runtime.icp import downsample_depth
-from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor
-from rgbd_reloc.runtime.onnx_model import default_model_path
-from rgbd_reloc.runtime.pose import KeyframeView, PoseConfig, estimate_pose
+from rgbd_reloc.runtime.core.geometry import inv_se3, lift_keypoints, rotation_error_deg, translation_error
+from rgbd_reloc.runtime.features.local_onnx import OnnxLocalExtractor
+from rgbd_reloc.runtime.inference.onnx_model import default_model_path
+from rgbd_reloc.runtime.io.frames import open_frames
+from rgbd_reloc.runtime.pose.config import PoseConfig
+from rgbd_reloc.runtime.pose.estimate import estimate_pose
+from rgbd_reloc.runtime.pose.icp import downsample_depth
+from rgbd_reloc.runtime.pose.view import KeyframeView
 
 KITCHEN = Path(__file__).resolve().parents[3] / "shared" / "data" / "7scenes-redkitchen"
 

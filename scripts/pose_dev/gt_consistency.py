@@ -11,14 +11,11 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from oracle_eval import build_views, oracle  # noqa: E402
-
-from rgbd_reloc.runtime.frames import open_frames  # noqa: E402
-from rgbd_reloc.runtime.geometry import rotation_error_deg, translation_error  # noqa: E402
-from rgbd_reloc.runtime.icp import IcpConfig, refine_pose  # noqa: E402
+from rgbd_reloc.runtime.core.geometry import rotation_error_deg, translation_error  # noqa: E402
+from rgbd_reloc.runtime.io.frames import open_frames  # noqa: E402
+from rgbd_reloc.runtime.pose.icp import IcpConfig, refine_pose  # noqa: E402
 
 
 def main(argv=None):

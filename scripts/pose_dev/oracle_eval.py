@@ -16,22 +16,23 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from rgbd_reloc.runtime.features import Features
-from rgbd_reloc.runtime.frames import open_frames
-from rgbd_reloc.runtime.geometry import lift_keypoints, rotation_error_deg, transform, translation_error
-from rgbd_reloc.runtime.icp import downsample_depth
-from rgbd_reloc.runtime.pose import KeyframeView, PoseConfig, estimate_pose, with_overrides
+from rgbd_reloc.runtime.core.geometry import lift_keypoints, rotation_error_deg, transform, translation_error
+from rgbd_reloc.runtime.features.base import Features
+from rgbd_reloc.runtime.io.frames import open_frames
+from rgbd_reloc.runtime.pose.config import PoseConfig, with_overrides
+from rgbd_reloc.runtime.pose.estimate import estimate_pose
+from rgbd_reloc.runtime.pose.icp import downsample_depth
+from rgbd_reloc.runtime.pose.view import KeyframeView
 
 CACHE = Path("/tmp/pose_dev_cache")
 
 
 def make_extractor(name: str, max_features: int):
     if name == "xfeat":
-        from rgbd_reloc.runtime.local_onnx import OnnxLocalExtractor
+        from rgbd_reloc.runtime.features.local_onnx import OnnxLocalExtractor
         root = Path(__file__).resolve().parents[2]
         return OnnxLocalExtractor(root / "models" / "xfeat.onnx", top_k=max_features, threads=1)
-    from rgbd_reloc.runtime.opencv_features import make_opencv_extractor
+    from rgbd_reloc.runtime.features.opencv import make_opencv_extractor
     return make_opencv_extractor(name, max_features)
 
 

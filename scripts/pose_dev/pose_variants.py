@@ -14,8 +14,8 @@ import argparse
 import json
 from pathlib import Path
 
-from rgbd_reloc.runtime.cli.run import run_queries
-from rgbd_reloc.runtime.pose import PoseConfig, with_overrides
+from rgbd_reloc.runtime.pose.config import PoseConfig, with_overrides
+from rgbd_reloc.runtime.runner import run_queries
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,1 @@
+"""Benchmarks: latency, model variants, retrieval scale, the generalization suite."""

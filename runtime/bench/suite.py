@@ -1,0 +1,224 @@
+"""Every pose configuration on every protocol of a suite, in one table.
+
+A change to the pose stage is done only when it holds on every scale and kind of motion, beside the
+plain baseline on the same frames (DESIGN.md, "No constant tuned on one scene"). This runs the named
+pose configurations (``pose.pose_preset``: default, baseline) over a list of protocols, each a map
+frame directory and a query frame directory: those of a suite written by ``reloc-synth suite``
+(``suite.json``) and any others named on the command line (e.g. the kitchen splits). Each map is
+built once and cached (``cli.run.resolve_map``); each (protocol, configuration) run is an ordinary
+``reloc-run`` output folder, so an interrupted suite resumes where it stopped.
+
+The table gives, per configuration: full success (5 cm / 5 deg) over all queries, the precision of
+the reported poses, the share reported, the median rotation error (a query without pose counts as
+infinite, as in ``metrics.evaluate``) and, where the query folder lists its trusted queries
+(``trusted.txt``: "timestamp frame-index" lines, written by the kitchen splits), the full success
+on those alone.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..core.errors import FrameError, InputError, RelocError
+from ..core.jsonfile import read_json
+from ..eval.metrics import evaluate
+from ..io.frames import open_frames
+
+SUITE_FORMAT = "rgbd-reloc-suite/1"
+
+
+@dataclass(frozen=True)
+class Protocol:
+    name: str
+    map: Path
+    query: Path
+
+    @property
+    def trusted(self) -> Path | None:
+        p = Path(self.query) / "trusted.txt"
+        return p if p.is_file() else None
+
+
+def read_suite(suite_dir) -> list[Protocol]:
+    """The protocols listed in ``suite_dir/suite.json``, their folders relative to it."""
+    root = Path(suite_dir)
+    path = root / "suite.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (write a suite with reloc-synth suite {root})")
+    info = read_json(path, ValueError)
+    if info.get("format") != SUITE_FORMAT:
+        raise InputError(f"{path}: format is {info.get('format')!r}, expected {SUITE_FORMAT!r}")
+    out = []
+    for k, p in enumerate(info.get("protocols", [])):
+        if not all(isinstance(p.get(f), str) for f in ("name", "map", "query")):
+            raise InputError(f"{path}: protocol {k} needs name, map and query")
+        out.append(Protocol(p["name"], root / p["map"], root / p["query"]))
+    return out
+
+
+def parse_protocol(spec: str) -> Protocol:
+    """``NAME=MAPDIR:QUERYDIR`` as given to ``--protocol``."""
+    name, sep, rest = spec.partition("=")
+    mapdir, sep2, query = rest.rpartition(":")
+    if not sep or not sep2 or not name or not mapdir or not query:
+        raise InputError(f"a protocol is NAME=MAPDIR:QUERYDIR, got {spec!r}")
+    return Protocol(name, Path(mapdir), Path(query))
+
+
+def select(protocols: list[Protocol], names) -> list[Protocol]:
+    """The protocols named (in that order); all when ``names`` is empty."""
+    if not names:
+        return list(protocols)
+    by = {p.name: p for p in protocols}
+    missing = [n for n in names if n not in by]
+    if missing:
+        raise InputError(f"unknown protocol(s) {', '.join(missing)}; the suite has {', '.join(by)}")
+    return [by[n] for n in names]
+
+
+def read_trusted(path) -> set[int]:
+    """Frame indices listed in a trusted.txt ("timestamp frame-index" per line)."""
+    out = set()
+    with open(path) as f:
+        for n, line in enumerate(f, 1):
+            s = line.split("#")[0].split()
+            if not s:
+                continue
+            try:
+                out.add(int(s[1]))
+            except (IndexError, ValueError):
+                raise FrameError(f"{path}:{n}: expected 'timestamp frame-index'") from None
+    return out
+
+
+def read_results(run_dir) -> list[dict]:
+    """The per-frame records of a run folder (results.jsonl), a torn last line skipped."""
+    path = Path(run_dir) / "results.jsonl"
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def trusted_metrics(run_dir, query_dir, trusted_path) -> dict:
+    """``metrics.evaluate`` over the trusted queries of a run."""
+    keep = read_trusted(trusted_path)
+    gt = {f.name: f.pose for f in open_frames(query_dir) if f.index in keep and f.pose is not None}
+    return evaluate(read_results(run_dir), gt)
+
+
+def cpu_model() -> str:
+    """The processor's name and how many cores this process may use (timings depend on both)."""
+    name = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    name = name or platform.processor() or platform.machine()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{name}, {cores} cores"
+
+
+def check_alpha(text: str) -> str:
+    """'auto' or a number in [0, 1], as reloc-run takes it."""
+    try:
+        ok = text == "auto" or 0.0 <= float(text) <= 1.0
+    except ValueError:
+        ok = False
+    if not ok:
+        raise InputError(f"--alpha must be 'auto' or a number in [0, 1], got {text!r}")
+    return text
+
+
+def run_dir_name(config: str, alpha) -> str:
+    return f"{config}-alpha-{alpha}"
+
+
+def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"), alpha="0.5",
+              cache_dir=None, threads: int | None = None, limit: int | None = None, log=print) -> list[dict]:
+    """Run each configuration on each protocol; one row per (protocol, configuration).
+
+    A protocol that cannot run (a missing folder, a map that cannot be built) gives rows with its
+    ``error`` and the suite goes on with the next.
+    """
+    from ..mapping.cache import default_cache_dir, resolve_map
+    from ..runner import run_queries
+    cache = Path(cache_dir) if cache_dir else default_cache_dir()
+    out = Path(out_dir)
+    rows = []
+    for p in protocols:
+        try:
+            mpath = resolve_map(p.map, None, None, cache, threads=threads, log=log)
+        except (RelocError, OSError) as e:
+            log(f"{p.name}: {e}")
+            rows += [{"protocol": p.name, "config": c, "error": str(e)} for c in configs]
+            continue
+        for c in configs:
+            run = out / p.name / run_dir_name(c, alpha)
+            log(f"{p.name}: {c} (alpha {alpha}) -> {run}")
+            row = {"protocol": p.name, "config": c, "alpha": alpha, "map": str(p.map), "query": str(p.query),
+                   "out": str(run)}
+            try:
+                s = run_queries(p.query, mpath, run, alpha=alpha, pose=c, cache_dir=cache, threads=threads,
+                                limit=limit, log=log)
+            except (RelocError, OSError) as e:
+                log(f"{p.name}: {c}: {e}")
+                rows.append({**row, "error": str(e)})
+                continue
+            m = s.get("metrics", {})
+            row.update({"queries": m.get("queries", 0), "full": m.get("success_5cm_5deg"),
+                        "precision": m.get("precision_5cm_5deg"), "reported": m.get("reported"),
+                        "median_rot_deg": m.get("median_rotation_deg"),
+                        "median_trans_cm": m.get("median_translation_cm")})
+            if p.trusted is not None:
+                t = trusted_metrics(run, p.query, p.trusted)
+                row.update({"trusted_queries": t["queries"], "trusted_full": t["success_5cm_5deg"]})
+            rows.append(row)
+    return rows
+
+
+def _pct(v) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:.1f} %"
+
+
+def _deg(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return "inf" if math.isinf(v) else f"{v:.2f}"
+
+
+def suite_table(rows: list[dict], configs) -> str:
+    """One markdown row per protocol; for each configuration full success, precision, reported,
+    median rotation error, and the trusted queries' full success where any protocol has them."""
+    trusted = any("trusted_full" in r for r in rows)
+    cols = ["full", "precision", "reported", "med rot deg"] + (["trusted full"] if trusted else [])
+    head = ["protocol", "n"] + [f"{c} {k}" for c in configs for k in cols]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    by = {}
+    for r in rows:
+        by.setdefault(r["protocol"], {})[r["config"]] = r
+    for name, per in by.items():
+        n = next((str(r["queries"]) for r in per.values() if "queries" in r), "-")
+        cells = [name, n]
+        for c in configs:
+            r = per.get(c, {})
+            if "error" in r:
+                cells += ["error"] + ["-"] * (len(cols) - 1)
+                continue
+            cells += [_pct(r.get("full")), _pct(r.get("precision")), _pct(r.get("reported")),
+                      _deg(r.get("median_rot_deg"))]
+            if trusted:
+                cells.append(f"{_pct(r['trusted_full'])} of {r['trusted_queries']}" if "trusted_full" in r else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

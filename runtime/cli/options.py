@@ -1,0 +1,149 @@
+"""The command-line flags of the localizer's configuration, declared once and shared with ``parents=``.
+
+    ap = argparse.ArgumentParser(parents=[models_options(), localizer_options()])
+    conf = config_from_args(ap.parse_args())          # a LocalizerConfig, checked
+
+and ``run_cli(prog, fn)``: the one wrapper that turns a ``RelocError`` (or a file-system error,
+which names its path) into one line on stderr and exit status 2, and lets anything else surface
+as the bug it is.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Callable
+
+from ..config import DIVERSITY, LocalizerConfig, parse_alpha
+from ..core.choices import ENGINES, GLOBAL_KINDS, LOCAL_FEATURES, PRECISIONS, REFINEMENTS
+from ..core.errors import InputError, RelocError
+from ..pose.config import POSE_PRESETS
+
+
+def _parent() -> argparse.ArgumentParser:
+    return argparse.ArgumentParser(add_help=False)
+
+
+def threads_options() -> argparse.ArgumentParser:
+    """--threads: inference threads."""
+    p = _parent()
+    p.add_argument("--threads", type=_positive_int, default=None,
+                   help="inference threads (default: all usable cores)")
+    return p
+
+
+def models_options(precision_default: str | None = None) -> argparse.ArgumentParser:
+    """--features, --global, --precision, --threads: which models a map is built with and run by."""
+    p = argparse.ArgumentParser(add_help=False, parents=[threads_options()])
+    p.add_argument("--features", choices=LOCAL_FEATURES, default=None,
+                   help="local features; a map's must match (default: the map's, or for a frame directory xfeat "
+                        "when its model is installed, else sift)")
+    p.add_argument("--global", dest="global_desc", choices=GLOBAL_KINDS, default=None,
+                   help="global descriptors when a map is built from frames: hybrid (NetVLAD RGB + depth "
+                        "thumbnail; default when the ONNX RGB branch is installed), netvlad, thumbnail")
+    p.add_argument("--precision", choices=PRECISIONS, default=precision_default,
+                   help="ONNX model variants (models/<stem>.<precision>.onnx); a map's must match (default: "
+                        + (precision_default or "the map's; fp32 when a map is built from frames") + ")")
+    return p
+
+
+def localizer_options() -> argparse.ArgumentParser:
+    """--engine, --alpha, --topk, --diversity, --pose, --refine: how a map is used per query."""
+    p = _parent()
+    p.add_argument("--engine", choices=list(ENGINES), default="auto",
+                   help="what runs the ONNX models: auto (default: OpenVINO's CPU runtime when the openvino extra "
+                        "is installed, in bf16 where the CPU computes bf16 natively, else onnxruntime), "
+                        "onnxruntime, openvino (the same files in f32), or openvino-bf16 (BENCHMARKS.md compares "
+                        "them per CPU)")
+    p.add_argument("--alpha", type=_alpha, default=0.5,
+                   help="Net-AF weight of RGB in [0, 1], or 'auto' (the map's calibration; default 0.5)")
+    p.add_argument("--topk", type=_positive_int, default=5, help="keyframes retrieved per query (default 5)")
+    p.add_argument("--diversity", type=_diversity, default=DIVERSITY, metavar="METRES,DEGREES|none",
+                   help="pass over retrieved keyframes this close to a better-ranked one, the metres scaled "
+                        f"with the map's depth (default {','.join(f'{x:g}' for x in DIVERSITY)}; none: plain top-k)")
+    p.add_argument("--pose", choices=POSE_PRESETS, default="default",
+                   help="pose stage: default, or baseline (the plain pipeline: RANSAC-Kabsch, no refinement, no "
+                        "depth-only fallback, a gate of the inlier count alone; for comparison)")
+    p.add_argument("--refine", choices=["none"] + [r for r in REFINEMENTS if r], default=None,
+                   help="pose refinement after RANSAC (default: the pose stage's)")
+    return p
+
+
+def cache_options() -> argparse.ArgumentParser:
+    """--cache-dir: where maps built from frame directories are kept."""
+    from ..mapping.cache import default_cache_dir
+    p = _parent()
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help=f"where maps built from frame directories are kept (default {default_cache_dir()})")
+    return p
+
+
+def tum_options() -> argparse.ArgumentParser:
+    """--tum-camera: intrinsics of a TUM RGB-D folder without intrinsics.json."""
+    p = _parent()
+    p.add_argument("--tum-camera", choices=["fr1", "fr2", "fr3"], default=None,
+                   help="TUM folders without intrinsics.json: the published freiburg camera")
+    return p
+
+
+def config_from_args(a: argparse.Namespace) -> LocalizerConfig:
+    """The ``LocalizerConfig`` of parsed flags (those a parser does not have keep their defaults)."""
+    keys = ("features", "global_desc", "precision", "threads", "engine", "alpha", "topk", "diversity")
+    conf = LocalizerConfig(**{k: getattr(a, k) for k in keys if hasattr(a, k)})
+    changes = {}
+    if getattr(a, "pose", None) is not None:
+        changes["pose"] = a.pose
+    if getattr(a, "refine", None) is not None:
+        changes["refine"] = a.refine
+    return conf.updated(**changes)
+
+
+def run_cli(prog: str, fn: Callable[[], int]) -> int:
+    """``fn()``, with a ``RelocError`` or ``OSError`` reported as ``prog: error: ...`` and exit 2, and
+    argparse's exits returned as codes (``main(argv)`` returns, so that it can be called and tested)."""
+    try:
+        return int(fn() or 0)
+    except SystemExit as e:                  # argparse: --help (0) or a flag it refused (2, already said)
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+    except (RelocError, OSError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+# argparse types: a wrong value is reported by argparse itself (exit 2, the flag named)
+
+def _argtype(fn):
+    def parse(text):
+        try:
+            return fn(text)
+        except (InputError, ValueError) as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+    parse.__name__ = fn.__name__.lstrip("_")
+    return parse
+
+
+@_argtype
+def _alpha(text: str):
+    return parse_alpha(text)
+
+
+@_argtype
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise ValueError(f"must be at least 1, got {v}")
+    return v
+
+
+@_argtype
+def _diversity(text: str):
+    if text.strip().lower() == "none":
+        return None
+    try:
+        m, d = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"must be METRES,DEGREES or none, got {text!r}") from None
+    return (m, d)

@@ -1,0 +1,1 @@
+"""Camera model, rigid-body geometry, trajectories, errors: the layer everything else stands on."""

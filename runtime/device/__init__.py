@@ -1,0 +1,1 @@
+"""Luxonis OAK cameras (depthai), live localization and recording."""

@@ -1,0 +1,109 @@
+"""The relocalization metrics of shared/README.md, from per-frame results and ground truth.
+
+Per protocol: translation success (<= 5 cm), rotation success (<= 5 deg), full success (both), the
+same at 10 cm / 10 deg, median translation (cm) and rotation (deg) errors over all queries with a
+query without pose counted as infinite, retrieval recall@1 and @5 (a retrieved keyframe is right
+within 30 cm and 30 deg of the query's true pose), the precision of the reported poses (share of
+them within 5 cm / 5 deg) and the share of queries reported as localized.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..core.geometry import rotation_error_deg, translation_error
+
+RETRIEVAL_T, RETRIEVAL_R = 0.30, 30.0
+
+
+def pose_errors(T_est, T_gt) -> tuple[float, float]:
+    """(translation metres, rotation degrees); (inf, inf) when there is no estimate."""
+    if T_est is None:
+        return math.inf, math.inf
+    return translation_error(np.asarray(T_est), T_gt), rotation_error_deg(np.asarray(T_est), T_gt)
+
+
+def evaluate(results: list[dict], ground_truth: dict, keyframe_poses: dict | None = None) -> dict:
+    """The metrics over the queries that have ground truth.
+
+    ``results``: dicts with ``name``, ``ok``, ``pose`` (4x4 nested list or array, or None) and
+    ``retrieved`` (keyframe names, nearest first). ``ground_truth``: query name -> T_wc.
+    ``keyframe_poses``: keyframe name -> T_wc (needed for the recall figures).
+    """
+    rows = [r for r in results if r["name"] in ground_truth]
+    n = len(rows)
+    te, re_, reported, r1, r5 = [], [], [], [], []
+    for r in rows:
+        gt = np.asarray(ground_truth[r["name"]])
+        pose = r.get("pose") if r.get("ok") else None
+        t, a = pose_errors(None if pose is None else np.asarray(pose, dtype=np.float64), gt)
+        te.append(t)
+        re_.append(a)
+        reported.append(pose is not None)
+        if keyframe_poses is not None:
+            hits = []
+            for name in r.get("retrieved", [])[:5]:
+                K = keyframe_poses.get(name)
+                hits.append(K is not None and translation_error(K, gt) <= RETRIEVAL_T
+                            and rotation_error_deg(K, gt) <= RETRIEVAL_R)
+            r1.append(bool(hits[:1] and hits[0]))
+            r5.append(any(hits))
+    te, re_, reported = np.array(te, float), np.array(re_, float), np.array(reported, bool)
+
+    def share(mask) -> float:
+        return float(np.mean(mask)) if n else float("nan")
+
+    s5 = (te <= 0.05) & (re_ <= 5.0)
+    out = {
+        "queries": n,
+        "translation_success_5cm": share(te <= 0.05),
+        "rotation_success_5deg": share(re_ <= 5.0),
+        "success_5cm_5deg": share(s5),
+        "success_10cm_10deg": share((te <= 0.10) & (re_ <= 10.0)),
+        "median_translation_cm": float(np.median(te) * 100) if n else float("nan"),
+        "median_rotation_deg": float(np.median(re_)) if n else float("nan"),
+        "reported": share(reported),
+        "precision_5cm_5deg": float(s5[reported].mean()) if reported.any() else float("nan"),
+        "reported_count": int(reported.sum()),
+    }
+    if keyframe_poses is not None:
+        out["recall_at_1"] = share(np.array(r1, bool))
+        out["recall_at_5"] = share(np.array(r5, bool))
+    return out
+
+
+COLUMNS = [
+    ("full 5cm/5deg", "success_5cm_5deg", "pct"),
+    ("trans 5cm", "translation_success_5cm", "pct"),
+    ("rot 5deg", "rotation_success_5deg", "pct"),
+    ("10cm/10deg", "success_10cm_10deg", "pct"),
+    ("med t cm", "median_translation_cm", "num"),
+    ("med r deg", "median_rotation_deg", "num"),
+    ("recall@1", "recall_at_1", "pct"),
+    ("recall@5", "recall_at_5", "pct"),
+    ("precision", "precision_5cm_5deg", "pct"),
+    ("reported", "reported", "pct"),
+]
+
+
+def _fmt(v, kind) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if kind == "pct":
+        return f"{100 * v:.1f} %"
+    return "inf" if math.isinf(v) else f"{v:.2f}"
+
+
+def format_table(metrics: dict | list[tuple[str, dict]], markdown: bool = True) -> str:
+    """A markdown table: one row per (label, metrics) pair, or one unlabeled row for a single dict."""
+    rows = [("queries", metrics)] if isinstance(metrics, dict) else list(metrics)
+    head = ["run", "n"] + [c[0] for c in COLUMNS]
+    body = [[label, str(m.get("queries", ""))] + [_fmt(m.get(key), kind) for _, key, kind in COLUMNS]
+            for label, m in rows]
+    if not markdown:
+        widths = [max(len(r[i]) for r in [head] + body) for i in range(len(head))]
+        return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in [head] + body)
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in body]
+    return "\n".join(lines)

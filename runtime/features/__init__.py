@@ -1,0 +1,1 @@
+"""Local features and global descriptors behind two small protocols, and the factory."""

@@ -1,0 +1,1 @@
+"""ONNX models run by onnxruntime or OpenVINO, configured from their own metadata."""

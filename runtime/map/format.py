@@ -1,0 +1,320 @@
+"""The map: a versioned folder of .npy arrays and a JSON header, no pickles, memory-mappable.
+
+Layout of a map folder (format ``rgbd-reloc-map/1``)::
+
+    header.json          format, models and their sha256, preprocessing, descriptor sizes,
+                         intrinsics, depth scale, fusion settings (alpha, auto-alpha calibration),
+                         feature backend, keyframe selection, source
+    names.npy            (K,) unicode   keyframe names (the source frames' names)
+    timestamps.npy       (K,) float64
+    T_wc.npy             (K, 4, 4) float64 camera-to-world
+    global_rgb.npy       (K, Dr) float32 L2-normalised   -- retrieval is one matrix product
+    global_depth.npy     (K, Dd) float32 L2-normalised
+    kp_offsets.npy       (K + 1,) int64   keyframe k owns rows kp_offsets[k]:kp_offsets[k+1] below
+    keypoints.npy        (N, 2) float32 pixels
+    descriptors.npy      (N, D) float16 (L2-normalised; float32 once loaded) or uint8 (binary)
+    scores.npy           (N,) float32
+    points_w.npy         (N, 3) float32 world frame (0 where invalid)
+    valid.npy            (N,) bool     the keypoint had valid depth
+    depth_small.npy      (K, h, w) uint16 millimetres, 0 = invalid (for depth-only ICP)
+    color_small.npy      (K, h, w, 3) uint8 BGR (for match pictures)
+
+Every array is read with ``allow_pickle=False`` (memory-mapped), and ``load_map`` checks the
+format, the shapes and the counts, naming the file at fault. Opening a map reads no array data:
+the per-keypoint rows of one keyframe are read from the files when that keyframe is asked for
+(``features(k)``, ``points(k)``, ``depth_m(k)``), through plain reads rather than the memory map,
+so that a long run over a large map does not keep every keyframe it ever touched resident.
+
+The header's ``precision`` (fp32, fp16, int8) names the precision of the ONNX models the map was
+built with (models/<stem>.<precision>.onnx); the sha256 of each model is in the header too.
+"""
+from __future__ import annotations
+
+import json
+import mmap
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..core.camera import Intrinsics
+from ..core.choices import PRECISIONS
+from ..core.errors import MapError, MismatchError
+from ..core.jsonfile import read_json
+from ..features.base import Features
+
+MAP_FORMAT = "rgbd-reloc-map/1"
+
+
+SMALL_W, SMALL_H = 160, 120
+
+
+ARRAYS = ("names", "timestamps", "T_wc", "global_rgb", "global_depth", "kp_offsets", "keypoints",
+          "descriptors", "scores", "points_w", "valid", "depth_small", "color_small")
+
+
+@dataclass
+class RelocMap:
+    path: Path
+    header: dict
+    names: np.ndarray
+    timestamps: np.ndarray
+    T_wc: np.ndarray
+    global_rgb: np.ndarray
+    global_depth: np.ndarray
+    kp_offsets: np.ndarray
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scores: np.ndarray
+    points_w: np.ndarray
+    valid: np.ndarray
+    depth_small: np.ndarray
+    color_small: np.ndarray
+    _index: dict = field(default_factory=dict, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics.from_dict(self.header["intrinsics"])
+
+    @property
+    def small_intrinsics(self) -> Intrinsics:
+        return Intrinsics.from_dict(self.header["depth_small"]["intrinsics"])
+
+    def index_of(self, name: str) -> int:
+        if not self._index:
+            self._index.update({str(n): i for i, n in enumerate(self.names)})
+        return self._index[name]
+
+    @property
+    def precision(self) -> str:
+        """Precision of the ONNX models the map was built with (maps from before it was recorded: fp32)."""
+        return str(self.header.get("precision") or "fp32")
+
+    def features(self, k: int) -> Features:
+        """Keyframe k's features; float descriptors come back as float32 (stored as float16)."""
+        a, b = int(self.kp_offsets[k]), int(self.kp_offsets[k + 1])
+        desc = read_rows(self.descriptors, a, b)
+        if desc.dtype != np.uint8:
+            desc = desc.astype(np.float32)
+        return Features(read_rows(self.keypoints, a, b), desc, read_rows(self.scores, a, b))
+
+    def points(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = int(self.kp_offsets[k]), int(self.kp_offsets[k + 1])
+        return read_rows(self.points_w, a, b), read_rows(self.valid, a, b)
+
+    def depth_m(self, k: int) -> np.ndarray:
+        return read_rows(self.depth_small, k, k + 1)[0].astype(np.float32) / 1000.0
+
+    def median_depth(self) -> float | None:
+        """The median depth (metres) the map's keyframes see: the header's ``scene.median_depth``
+        (measured on the full frames at build time), else measured on up to 64 of the small depth
+        images (maps built before it was recorded); None without any valid depth."""
+        med = (self.header.get("scene") or {}).get("median_depth")
+        if med:
+            return float(med)
+        k = len(self)
+        pick = np.unique(np.linspace(0, k - 1, min(k, 64)).astype(int)) if k else []
+        meds = [np.median(d[d > 0]) for d in (self.depth_m(int(i)) for i in pick) if (d > 0).any()]
+        return float(np.median(meds)) if meds else None
+
+
+def read_rows(arr: np.ndarray, a: int, b: int) -> np.ndarray:
+    """Rows ``a:b`` of an array (read-only when read from a file).
+
+    For an array that is a whole memory-mapped ``.npy`` file the rows are read from the file with
+    one ``pread`` instead of through the mapping: the bytes land in a private buffer that is freed
+    with the array, and the file's pages stay in the page cache without counting as this process's
+    resident memory. Any other array is sliced.
+    """
+    if (isinstance(arr, np.memmap) and isinstance(arr.base, mmap.mmap) and arr.filename
+            and arr.flags.c_contiguous and hasattr(os, "pread")):
+        a, b = max(0, int(a)), min(len(arr), int(b))
+        if b <= a:
+            return np.asarray(arr[a:a])
+        row = arr.dtype.itemsize * int(np.prod(arr.shape[1:], dtype=np.int64))
+        n = (b - a) * row
+        fd = os.open(arr.filename, os.O_RDONLY)
+        try:
+            buf = os.pread(fd, n, int(arr.offset) + a * row)
+        finally:
+            os.close(fd)
+        if len(buf) != n:
+            raise MapError(f"{arr.filename}: truncated (rows {a}:{b} need {n} bytes, read {len(buf)})")
+        return np.frombuffer(buf, dtype=arr.dtype).reshape((b - a,) + arr.shape[1:])
+    return np.asarray(arr[a:b])
+
+
+def small_depth(depth_m: np.ndarray, width: int = SMALL_W, height: int = SMALL_H,
+                max_jump_rel: float = 0.03, max_jump_abs: float = 0.01) -> np.ndarray:
+    """Block-averaged depth (metres) at a lower resolution, 0 where a block is mostly invalid or spans an edge.
+
+    Block averaging keeps the pixel-centre convention of ``Intrinsics.scaled``; needs the size to
+    divide the input's (otherwise the valid-aware area resize is used without the edge test).
+    """
+    d = np.asarray(depth_m, dtype=np.float32)
+    H, W = d.shape
+    if H % height == 0 and W % width == 0:
+        fy, fx = H // height, W // width
+        b = d.reshape(height, fy, width, fx).transpose(0, 2, 1, 3).reshape(height, width, fy * fx)
+        v = b > 0
+        cnt = v.sum(-1)
+        mean = np.where(cnt > 0, (b * v).sum(-1) / np.maximum(cnt, 1), 0.0)
+        hi = np.where(v, b, -np.inf).max(-1)
+        lo = np.where(v, b, np.inf).min(-1)
+        ok = (cnt * 2 >= fy * fx) & (hi - lo <= max_jump_abs + max_jump_rel * mean)
+        return np.where(ok, mean, 0.0).astype(np.float32)
+    v = (d > 0).astype(np.float32)
+    s = cv2.resize(d * v, (width, height), interpolation=cv2.INTER_AREA)
+    w = cv2.resize(v, (width, height), interpolation=cv2.INTER_AREA)
+    return np.where(w >= 0.5, s / np.maximum(w, 1e-6), 0.0).astype(np.float32)
+
+
+def to_mm(depth_m: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(np.asarray(depth_m, np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def save_map(path, header: dict, arrays: dict) -> Path:
+    """Write a map folder atomically (a temporary sibling renamed into place). A symbolic link is
+    followed: the map is written where it points (even when that does not exist yet)."""
+    path = Path(path)
+    if path.is_symlink():
+        path = path.resolve()
+    missing = [a for a in ARRAYS if a not in arrays]
+    if missing:
+        raise ValueError(f"save_map: missing arrays {missing}")
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for name in ARRAYS:
+        np.save(tmp / f"{name}.npy", np.asarray(arrays[name]), allow_pickle=False)
+    (tmp / "header.json").write_text(json.dumps(header, indent=1) + "\n")
+    if path.exists():
+        if not (path / "header.json").is_file():
+            shutil.rmtree(tmp)
+            raise FileExistsError(f"{path}: exists and is not a map folder; refusing to overwrite it")
+        shutil.rmtree(path)
+    os.replace(tmp, path)
+    return path
+
+
+def read_header(path) -> dict:
+    path = Path(path)
+    hp = path / "header.json"
+    if not path.is_dir():
+        raise MapError(f"{path}: not a map folder (reloc-map build writes one)")
+    if not hp.is_file():
+        raise MapError(f"{hp}: missing; {path} is not a map folder")
+    header = read_json(hp, MapError)
+    if header.get("format") != MAP_FORMAT:
+        raise MapError(f"{hp}: format is {header.get('format')!r}, this runtime reads {MAP_FORMAT!r}")
+    return header
+
+
+def load_map(path, mmap: bool = True) -> RelocMap:
+    """Open a map folder (arrays memory-mapped unless ``mmap=False``), checking its consistency."""
+    path = Path(path)
+    header = read_header(path)
+    arr = {}
+    for name in ARRAYS:
+        f = path / f"{name}.npy"
+        if not f.is_file():
+            raise MapError(f"{f}: missing")
+        try:
+            arr[name] = np.load(f, mmap_mode="r" if mmap else None, allow_pickle=False)
+        except ValueError as e:
+            raise MapError(f"{f}: cannot read ({e})") from None
+    K = len(arr["names"])
+    N = int(arr["kp_offsets"][-1]) if len(arr["kp_offsets"]) else -1
+
+    def need(cond, name, what):
+        if not cond:
+            raise MapError(f"{path / (name + '.npy')}: {what}")
+
+    need(K == header.get("keyframes", K), "names", f"{K} names, header says {header.get('keyframes')} keyframes")
+    for name, shape in (("timestamps", (K,)), ("T_wc", (K, 4, 4)), ("kp_offsets", (K + 1,))):
+        need(arr[name].shape == shape, name, f"shape {arr[name].shape}, expected {shape}")
+    g = header["global"]
+    need(arr["global_rgb"].shape == (K, g["rgb"]["dim"]), "global_rgb",
+         f"shape {arr['global_rgb'].shape}, expected {(K, g['rgb']['dim'])}")
+    need(arr["global_depth"].shape == (K, g["depth"]["dim"]), "global_depth",
+         f"shape {arr['global_depth'].shape}, expected {(K, g['depth']['dim'])}")
+    for name, tail in (("keypoints", (2,)), ("descriptors", (header["features"]["dim"],)), ("scores", ()),
+                       ("points_w", (3,)), ("valid", ())):
+        need(arr[name].shape == (N,) + tail, name, f"shape {arr[name].shape}, expected {(N,) + tail}")
+    ds = header["depth_small"]
+    need(arr["depth_small"].shape == (K, ds["height"], ds["width"]), "depth_small",
+         f"shape {arr['depth_small'].shape}, expected {(K, ds['height'], ds['width'])}")
+    need(arr["color_small"].shape[:3] == (K, ds["height"], ds["width"]), "color_small",
+         f"shape {arr['color_small'].shape}, expected {(K, ds['height'], ds['width'], 3)}")
+    need(bool(np.all(np.diff(arr["kp_offsets"]) >= 0)) and int(arr["kp_offsets"][0]) == 0, "kp_offsets",
+         "offsets must start at 0 and never decrease")
+    return RelocMap(path=path, header=header, **arr)
+
+
+def check_compatible(header: dict, map_path, features: dict | None, global_rgb: dict | None,
+                     global_depth: dict | None, precision: str | None = None) -> None:
+    """Refuse a map built with other models: compare backend names and sha256 against the runtime's.
+
+    ``precision`` is the runtime's model precision; when the models differ and the map was built
+    at another precision (its header says so, or its sha256 is that of a shipped variant), the
+    message says which ``--precision`` opens the map.
+    """
+    problems = []
+    mismatched = []
+    for role, have in (("features", features), ("global rgb", global_rgb), ("global depth", global_depth)):
+        if have is None:
+            continue
+        want = header["features"] if role == "features" else header["global"][role.split()[1]]
+        if want.get("name") != have.get("name"):
+            problems.append(f"{role}: map built with {want.get('name')!r}, runtime has {have.get('name')!r}")
+        elif want.get("sha256") != have.get("sha256"):
+            problems.append(f"{role} {want.get('name')!r}: map built with sha256 {str(want.get('sha256'))[:12]}..., "
+                            f"runtime's model is {str(have.get('sha256'))[:12]}...")
+            mismatched.append((role, want.get("sha256")))
+    if problems:
+        hint = " Rebuild it with reloc-map build."
+        built = _built_precision(header, mismatched)
+        if built is not None and built != (precision or "fp32"):
+            hint = (f" The map was built with the {built} models and this runtime loaded the "
+                    f"{precision or 'fp32'} ones: open it with --precision {built} (Localizer.from_map(..., "
+                    f"precision={built!r})), or rebuild it with reloc-map build --precision {precision or 'fp32'}.")
+        raise MismatchError(f"{map_path}: this map was built with other models than this runtime uses — "
+                               + "; ".join(problems) + "." + hint)
+
+
+def _built_precision(header: dict, mismatched: list) -> str | None:
+    """The precision a map was built at: its header's, else the shipped variant whose sha256 it names."""
+    if header.get("precision"):
+        return str(header["precision"])
+    if not mismatched:
+        return None
+    from ..inference.onnx_model import default_model_path, sha256_file
+    kinds = {"features": header["features"].get("backend"), "global rgb": "global-rgb",
+             "global depth": "global-depth"}
+    for role, sha in mismatched:
+        for prec in PRECISIONS:
+            try:
+                if sha256_file(default_model_path(kinds[role], prec)) == sha:
+                    return prec
+            except (FileNotFoundError, ValueError):
+                continue
+    return None
+
+
+def write_header(path, header: dict) -> None:
+    """Replace a map's header.json (atomically: a temporary file renamed into place)."""
+    hp = Path(path) / "header.json"
+    tmp = hp.with_name(f".header.json.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(header, indent=1) + "\n")
+    os.replace(tmp, hp)
+
+
+def _json_safe(x):
+    return None if x is None else json.loads(json.dumps(x, default=str))

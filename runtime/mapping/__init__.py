@@ -1,0 +1,1 @@
+"""Building, calibrating and caching maps (pipeline steps above the pose stage)."""

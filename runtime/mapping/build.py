@@ -1,0 +1,165 @@
+"""reloc-map build: a map folder from a frame directory with poses."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..core.choices import PRECISIONS
+from ..core.errors import FrameError, InputError
+from ..core.geometry import lift_keypoints, rotation_error_deg, transform, translation_error
+from ..map.format import MAP_FORMAT, SMALL_H, SMALL_W, RelocMap, _json_safe, save_map, small_depth, to_mm
+
+
+def select_keyframes(poses: list[np.ndarray], motion_m: float | None, motion_deg: float | None) -> list[int]:
+    """Indices kept when a frame must move ``motion_m`` metres or turn ``motion_deg`` degrees from the last kept one."""
+    if not motion_m and not motion_deg:
+        return list(range(len(poses)))
+    keep = [0] if poses else []
+    for i in range(1, len(poses)):
+        last = poses[keep[-1]]
+        if (motion_m and translation_error(poses[i], last) >= motion_m) or \
+                (motion_deg and rotation_error_deg(poses[i], last) >= motion_deg):
+            keep.append(i)
+    return keep
+
+
+def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail", max_features: int = 2000,
+              keyframe_motion: tuple[float, float] | None = None, calibrate: bool = True,
+              calib_frames: int = 40, seed: int = 0, threads: int | None = None, skip_unposed: bool = False,
+              progress=None, log=None, precision: str = "fp32") -> Path:
+    """Build a map folder from a frame directory (or an open FrameSource) with camera-to-world poses.
+
+    ``features`` names the local backend (xfeat, superpoint, sift, asift, orb), ``global_desc`` the
+    global descriptors (``thumbnail`` or ``netvlad``: the ONNX models in models/), ``precision``
+    which of the shipped ONNX variants they use (fp32, fp16, int8; recorded in the header). With
+    ``calibrate``, ``calib_frames`` keyframes (seeded choice) are degraded (``retrieval.degraded_copies``)
+    to fit the auto-alpha table stored in the header.
+    """
+    from ..features.factory import make_global_descriptors, make_local_extractor
+    from ..io.frames import FrameSource, open_frames
+    from ..retrieval.alpha import calibrate_alpha, degraded_copies, query_stats
+
+    src = frames if isinstance(frames, FrameSource) else open_frames(frames)
+    unposed = [f for f in src if f.pose is None]
+    if len(unposed) == len(src):
+        raise FrameError(f"{src.root}: no frame has a pose; a map needs camera-to-world poses "
+                         "(poses.txt in a native folder, groundtruth.txt for TUM, frame-*.pose.txt for 7-Scenes)")
+    if unposed and not skip_unposed:
+        raise FrameError(f"{src.root}: {len(unposed)} of {len(src)} frames have no pose (first: {unposed[0].name}); "
+                         "give poses for every frame or pass --skip-unposed")
+    posed = [f for f in src if f.pose is not None]
+    motion = keyframe_motion or (None, None)
+    keep = select_keyframes([f.pose for f in posed], motion[0], motion[1])
+    kfs = [posed[i] for i in keep]
+    if precision not in PRECISIONS:
+        raise InputError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
+    extractor = make_local_extractor(features, max_features=max_features, threads=threads, precision=precision)
+    g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads, precision=precision)
+    intr = src.intrinsics
+    sw, sh = SMALL_W, SMALL_H
+    small_intr = intr.scaled(sw, sh)
+    lists = {k: [] for k in ("names", "timestamps", "T_wc", "global_rgb", "global_depth", "keypoints",
+                             "descriptors", "scores", "points_w", "valid", "depth_small", "color_small")}
+    offsets = [0]
+    valid_share = []
+    median_depth = []
+    t0 = time.perf_counter()
+    it = kfs if progress is None else progress(kfs, desc="map", total=len(kfs))
+    for fr in it:
+        color, depth = fr.color(), fr.depth()
+        T = np.asarray(fr.pose, dtype=np.float64)
+        feats = extractor(color)
+        pts_c, valid = lift_keypoints(feats.keypoints, depth, intr)
+        pts_w = np.where(valid[:, None], transform(T, pts_c), 0.0)
+        lists["names"].append(fr.name)
+        lists["timestamps"].append(fr.timestamp)
+        lists["T_wc"].append(T)
+        lists["global_rgb"].append(g_rgb(color))
+        lists["global_depth"].append(g_dep(depth))
+        lists["keypoints"].append(feats.keypoints.astype(np.float32))
+        lists["descriptors"].append(feats.descriptors)
+        lists["scores"].append(feats.scores.astype(np.float32))
+        lists["points_w"].append(pts_w.astype(np.float32))
+        lists["valid"].append(valid)
+        lists["depth_small"].append(to_mm(small_depth(depth, sw, sh)))
+        lists["color_small"].append(cv2.resize(color, (sw, sh), interpolation=cv2.INTER_AREA))
+        offsets.append(offsets[-1] + len(feats))
+        valid_share.append(float((depth > 0).mean()))
+        if (depth > 0).any():
+            median_depth.append(float(np.median(depth[depth > 0])))
+    build_s = time.perf_counter() - t0
+    dim = int(lists["descriptors"][0].shape[1]) if lists["descriptors"] else 0
+    desc_dtype = lists["descriptors"][0].dtype if lists["descriptors"] else np.float32
+    arrays = {
+        "names": np.array(lists["names"], dtype="<U128"),
+        "timestamps": np.array(lists["timestamps"], np.float64),
+        "T_wc": np.stack(lists["T_wc"]),
+        "global_rgb": np.stack(lists["global_rgb"]).astype(np.float32),
+        "global_depth": np.stack(lists["global_depth"]).astype(np.float32),
+        "kp_offsets": np.array(offsets, np.int64),
+        "keypoints": np.concatenate(lists["keypoints"]).reshape(-1, 2),
+        "descriptors": np.concatenate(lists["descriptors"]).reshape(-1, dim).astype(
+            np.uint8 if desc_dtype == np.uint8 else np.float16),
+        "scores": np.concatenate(lists["scores"]),
+        "points_w": np.concatenate(lists["points_w"]).reshape(-1, 3),
+        "valid": np.concatenate(lists["valid"]).astype(bool),
+        "depth_small": np.stack(lists["depth_small"]),
+        "color_small": np.stack(lists["color_small"]),
+    }
+    calibration = None
+    if calibrate and len(kfs) >= 3:
+        rng = np.random.default_rng(seed)
+        pick = np.sort(rng.choice(len(kfs), size=min(calib_frames, len(kfs)), replace=False))
+        samples = []
+        cit = pick if progress is None else progress(pick, desc="calibrate alpha", total=len(pick))
+        for k in cit:
+            color = kfs[k].color()
+            for img, _note in degraded_copies(color, rng):
+                samples.append((int(k), g_rgb(img), arrays["global_depth"][k], query_stats(img, None)))
+        try:
+            calibration = calibrate_alpha(arrays["global_rgb"], arrays["global_depth"], arrays["T_wc"], samples,
+                                          valid_ref=float(np.percentile(valid_share, 10)) * 0.8)
+        except ValueError as e:
+            if log:
+                log(f"auto-alpha not calibrated: {e}")
+    median = round(float(np.median(median_depth)), 4) if median_depth else None
+    header = {
+        "format": MAP_FORMAT,
+        "created_unix": time.time(),
+        "keyframes": len(kfs),
+        "source": {"path": str(Path(src.root).resolve()), "layout": src.layout, "frames": len(src),
+                   "posed": len(posed)},
+        "keyframe_selection": {"motion_m": motion[0], "motion_deg": motion[1]},
+        "intrinsics": intr.to_dict(),
+        "depth_scale": float(src.depth_scale),
+        "precision": precision,
+        "features": {"name": extractor.name, "backend": features, "max_features": int(max_features),
+                     "dim": dim, "binary": bool(desc_dtype == np.uint8),
+                     "sha256": extractor.sha256, "precision": extractor.describe()["precision"],
+                     "keypoints": int(offsets[-1]),
+                     "valid_points": int(arrays["valid"].sum())},
+        "global": {"type": global_desc, "rgb": g_rgb.describe(), "depth": g_dep.describe()},
+        "models": {"global-rgb": g_rgb.sha256, "global-depth": g_dep.sha256,
+                   "local": extractor.sha256},
+        "preprocessing": {"global-rgb": _json_safe(g_rgb.preprocessing),
+                          "global-depth": _json_safe(g_dep.preprocessing),
+                          "local": _json_safe(extractor.preprocessing)},
+        "lift": {"rule": "bilinear, rejected across depth edges", "max_jump_rel": 0.03, "max_jump_abs": 0.01},
+        "depth_small": {"width": sw, "height": sh, "units": "mm", "intrinsics": small_intr.to_dict(),
+                        "rule": "block mean, 0 where under half valid or across an edge"},
+        "fusion": {"default_alpha": 0.5, "auto": calibration, "seed": int(seed)},
+        # the range the map's frames see: the scale of the pose stage's tolerances without query depth
+        "scene": {"median_depth": median},
+        "build_seconds": round(build_s, 2),
+    }
+    if calibrate:
+        from .calibrate import calibrate as calibrate_pose
+        header.update(calibrate_pose(RelocMap(path=Path(out), header=header, **arrays), lambda k: kfs[k], extractor,
+                                     seed=seed, progress=progress))
+        for key in ("pose_reference", "pose_gate"):
+            if log and header[key].get("reason"):
+                log(f"{key.replace('_', ' ')}: {header[key]['reason']}")
+    return save_map(out, header, arrays)

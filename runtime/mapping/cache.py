@@ -1,0 +1,84 @@
+"""Maps built from frame directories on first use and kept in a cache folder."""
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from ..core.choices import PRECISIONS
+from ..core.errors import InputError, MapError
+from ..core.progress import progress
+from ..features.factory import default_features, default_global
+from ..io.frames import open_frames
+from ..map.format import read_header
+from .build import build_map
+
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("RELOC_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "rgbd-reloc")
+    return Path(base) / "maps"
+
+
+def _fingerprint(root: Path) -> str:
+    """What identifies a frame directory's content cheaply: its index and pose files, sizes and times."""
+    h = hashlib.sha256(str(root.resolve()).encode())
+    for name in ("frames.csv", "poses.txt", "meta.json", "intrinsics.json", "rgb.txt", "depth.txt",
+                 "groundtruth.txt"):
+        p = root / name
+        if p.is_file():
+            h.update(name.encode() + p.read_bytes())
+    if not (root / "frames.csv").is_file() and not (root / "rgb.txt").is_file():  # 7-Scenes: list the files
+        for p in sorted(root.glob("frame-*.pose.txt")):
+            st = p.stat()
+            h.update(f"{p.name}{st.st_size}{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:16]
+
+
+def _models_tag(features: str, global_desc: str, precision: str = "fp32") -> str:
+    """Short hash of the installed ONNX models (of this precision) a map of these settings is built
+    with, so that a cached map is rebuilt, not refused, after the models change."""
+    from ..inference.onnx_model import default_model_path, sha256_file
+    kinds = ([features] if features in ("xfeat", "superpoint") else []) + \
+        {"netvlad": ["global-rgb", "global-depth"], "hybrid": ["global-rgb"]}.get(global_desc, [])
+    h = hashlib.sha256()
+    for kind in kinds:
+        try:
+            h.update(sha256_file(default_model_path(kind, precision)).encode())
+        except (FileNotFoundError, ValueError):
+            h.update(b"missing")
+    return h.hexdigest()[:8]
+
+
+def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_dir: Path,
+                max_features: int = 2000, threads: int | None = None, log=print,
+                precision: str | None = None) -> Path:
+    """A map folder as it is, or a frame directory built into a cached map (reused when already built).
+
+    A map is built with the ``precision`` ONNX variants (None: fp32); the cache key names the
+    precision and hashes those models, so each precision has its own cached map."""
+    p = Path(map_arg)
+    if (p / "header.json").is_file():
+        return p
+    if not p.is_dir():
+        raise FileNotFoundError(f"{p}: no such map folder or frame directory")
+    open_frames(p)  # reports a malformed frame directory with the file at fault
+    features = features or default_features()
+    global_desc = global_desc or default_global()
+    precision = precision or "fp32"
+    if precision not in PRECISIONS:
+        raise InputError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
+    key = (f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{precision}-"
+           f"{_models_tag(features, global_desc, precision)}")
+    out = Path(cache_dir) / key
+    if (out / "header.json").is_file():
+        try:
+            read_header(out)
+            log(f"map: cached {out}")
+            return out
+        except MapError:
+            pass
+    log(f"map: building {out} from {p} ({features}, {global_desc}, {precision}); done once, then cached")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return build_map(p, out, features=features, global_desc=global_desc, max_features=max_features,
+                     threads=threads, progress=progress, log=log, precision=precision)

@@ -1,0 +1,1 @@
+"""The pose stage: matching, RANSAC-Kabsch, PnP, ICP and depth-only fallbacks, the gate."""

@@ -1,0 +1,161 @@
+"""reloc-run's step: relocalize every frame of a query directory into a results folder."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import LocalizerConfig, localizer_config
+from .core.errors import InputError, RelocError
+from .core.geometry import tum_line
+from .core.jsonfile import read_json
+from .core.progress import progress
+from .eval.metrics import evaluate
+from .io.frames import open_frames
+from .localizer import Localizer
+from .mapping.cache import default_cache_dir, resolve_map
+
+RUN_FORMAT = "rgbd-reloc-run/1"
+
+
+def _read_results(path: Path) -> list[dict]:
+    out = []
+    if not path.is_file():
+        return out
+    with open(path) as f:
+        for n, line in enumerate(f, 1):
+            s = line.strip()
+            if not s:
+                continue
+            try:
+                out.append(json.loads(s))
+            except json.JSONDecodeError:
+                # An interrupted run may leave a partial last line; anything else is damage.
+                if n == sum(1 for _ in open(path)):
+                    break
+                raise RelocError(f"{path}:{n}: not a JSON line; move the file away to start over") from None
+    return out
+
+
+def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = None, *, viz_dir=None,
+                limit: int | None = None, cache_dir=None, tum_camera: str | None = None, log=print,
+                **changes) -> dict:
+    """Localize every query frame, writing results as they come; returns the summary (with metrics if GT).
+
+    ``config`` (None: ``LocalizerConfig()``) with ``changes`` applied field by field
+    (``LocalizerConfig.updated``: ``pose`` may be a preset name, ``refine`` changes its refinement).
+    ``map_path``: a map folder, or a frame directory with poses built into a cached map
+    (``mapping.cache.resolve_map``, in ``cache_dir``). A rerun into the same ``out_dir`` skips the
+    frames already there."""
+    config = localizer_config(config, **changes)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    src = open_frames(queries, tum_camera=tum_camera)
+    mpath = resolve_map(map_path, config.features, config.global_desc, Path(cache_dir or default_cache_dir()),
+                        max_features=config.max_features or 2000, threads=config.threads, log=log,
+                        precision=config.precision)
+    t_load = time.perf_counter()
+    loc = Localizer.from_map(mpath, config)
+    load_ms = (time.perf_counter() - t_load) * 1e3
+    diversity = config.diversity
+    settings = {"format": RUN_FORMAT, "queries": str(Path(queries).resolve()), "map": str(Path(mpath).resolve()),
+                "features": loc.map.header["features"]["backend"], "global": loc.map.header["global"]["type"],
+                "precision": loc.precision, "engine": loc.engine, "alpha": config.alpha, "topk": int(config.topk),
+                "refine": config.pose.refine, "pose": config.pose_name,
+                "diversity": None if diversity is None else [float(x) for x in diversity]}
+    run_json = out / "run.json"
+    if run_json.is_file():
+        old = read_json(run_json, InputError)
+        old.setdefault("precision", "fp32")  # run folders from before the precision was recorded
+        old.setdefault("engine", "onnxruntime")  # ... and the engine
+        old.setdefault("pose", "default")  # ... and the pose configuration
+        if old != settings:
+            diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
+            raise InputError(f"{out}: holds the results of another run ({diff}); choose another --out")
+    else:
+        run_json.write_text(json.dumps(settings, indent=1) + "\n")
+    res_path = out / "results.jsonl"
+    done = {r["name"]: r for r in _read_results(res_path)}
+    frames = list(src)[:limit] if limit else list(src)
+    todo = [f for f in frames if f.name not in done]
+    if done:
+        log(f"resuming: {len(frames) - len(todo)} of {len(frames)} frames already in {res_path}")
+    # Rewrite the file without a possibly torn last line before appending.
+    with open(res_path, "w") as f:
+        for r in done.values():
+            f.write(json.dumps(r) + "\n")
+    viz = None
+    if viz_dir:
+        from .eval.viz import match_image, write_png
+        viz = Path(viz_dir)
+    with open(res_path, "a") as f:
+        for fr in progress(todo, desc="localize", total=len(todo)):
+            rec = {"name": fr.name, "index": fr.index, "timestamp": fr.timestamp}
+            try:
+                r = loc.localize_frame(fr)
+                rec.update(r.to_dict())
+                if viz is not None and r.retrieved:
+                    color, depth = fr.rgbd()
+                    _viz_matches(loc, color, depth, fr.intrinsics, r, viz / f"{fr.name}.png", match_image,
+                                 write_png)
+            except (RelocError, OSError) as e:  # a frame that cannot be read or is refused: recorded
+                rec.update({"ok": False, "status": "error", "reason": str(e), "pose": None, "retrieved": []})
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+            done[fr.name] = rec
+    results = [done[f.name] for f in frames if f.name in done]
+    with open(out / "poses.txt", "w") as f:
+        for r in results:
+            if r.get("ok"):
+                f.write(tum_line(r["timestamp"], np.asarray(r["pose"])) + "\n")
+    summary = dict(settings)
+    summary.update({"frames": len(results), "localized": sum(bool(r.get("ok")) for r in results),
+                    "errors": sum(r.get("status") == "error" for r in results), "map_load_ms": round(load_ms, 1)})
+    stages = sorted({k for r in results for k in r.get("timings_ms", {})})
+    summary["timings_ms"] = {k: {"median": round(float(np.median(v)), 2), "mean": round(float(np.mean(v)), 2)}
+                             for k in stages
+                             for v in [[r["timings_ms"][k] for r in results if k in r.get("timings_ms", {})]]}
+    reasons = {}
+    for r in results:
+        if not r.get("ok"):
+            key = str(r.get("reason", "")).split("(")[0].strip()
+            reasons[key] = reasons.get(key, 0) + 1
+    summary["not_localized_reasons"] = reasons
+    gt = {f.name: f.pose for f in frames if f.pose is not None}
+    if gt:
+        kf = {str(n): np.asarray(T) for n, T in zip(loc.map.names, loc.map.T_wc)}
+        summary["metrics"] = evaluate(results, gt, kf)
+        if viz is not None:
+            from .eval.viz import trajectory_plot, write_png
+            est = {r["name"]: np.asarray(r["pose"]) for r in results if r.get("ok")}
+            img = trajectory_plot(gt, est, np.asarray(loc.map.T_wc)[:, :3, 3], title=Path(queries).name)
+            write_png(viz / "trajectory.png", img)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    return summary
+
+
+def _viz_matches(loc: Localizer, color, depth, intr, r, path, match_image, write_png, max_lines: int = 200) -> None:
+    """Query vs its top retrieved keyframe: mutual-ratio matches (recomputed for the picture), green
+    where the reported pose maps the query's 3D point within 5 cm of the keyframe's, red elsewhere."""
+    from .core.geometry import lift_keypoints, transform
+    from .pose.matching import match_mutual
+    k = loc.map.index_of(r.retrieved[0])
+    fq = loc.extractor(color)
+    fk = loc.map.features(k)
+    m = np.asarray(match_mutual(fq, fk, ratio=loc.pose_config.ratio_binary if fq.binary else loc.pose_config.ratio))
+    m = m.reshape(-1, 2)[:max_lines]
+    good = np.zeros(len(m), bool)
+    if r.ok and depth is not None and len(m):
+        pq, vq = lift_keypoints(fq.keypoints[m[:, 0]], depth, intr)
+        pk, vk = loc.map.points(k)
+        d = np.linalg.norm(transform(r.pose, pq) - pk[m[:, 1]], axis=1)
+        good = vq & vk[m[:, 1]] & (d < 0.05)
+    small = np.asarray(loc.map.color_small[k])
+    s = small.shape[1] / loc.map.intrinsics.width
+    title = (f"{r.status}{': ' + r.reason[:60] if r.reason else ''} | {r.method} inliers {r.inliers} | "
+             f"alpha {r.alpha:.2f} | top-1 {r.retrieved[0]} | green: consistent with the pose")
+    img = match_image(color, small, fq.keypoints[m[:, 0]] if len(m) else np.zeros((0, 2)),
+                      fk.keypoints[m[:, 1]] * s if len(m) else np.zeros((0, 2)), inlier=good, title=title)
+    write_png(path, img)

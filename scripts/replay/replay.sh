@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Replay the same protocols on the installed code into OUT, for compare_runs.py against another
+# code state's OUT (docs: BENCHMARKS.md, "Session 6").
+#   scripts/replay/replay.sh OUT [SUITE_DIR] [SPLITS_DIR]
+# SUITE_DIR: a suite from `reloc-synth suite SUITE_DIR --size ci` (default /tmp/suite-ci);
+# SPLITS_DIR: folders from ../shared/tools/make_split.py kitchen-hard and kitchen-hard-nocolor
+# (default /tmp/splits). Maps are built afresh into OUT/cache, so the map build is replayed too.
+set -euo pipefail
+out=${1:?usage: replay.sh OUT [SUITE_DIR] [SPLITS_DIR]}
+suite=${2:-/tmp/suite-ci}
+splits=${3:-/tmp/splits}
+lscpu | grep -E "Model name|Flags" | cut -c1-200
+reloc-bench suite "$suite" --configs default,baseline --alpha auto --out "$out/runs" --cache-dir "$out/cache" \
+  --protocol "kitchen-hard=$splits/kitchen-hard/map:$splits/kitchen-hard/query" \
+  --protocol "kitchen-hard-nocolor=$splits/kitchen-hard-nocolor/map:$splits/kitchen-hard-nocolor/query" \
+  --json "$out/suite.json"

@@ -1,0 +1,132 @@
+"""Depth-only pose: small depth images, normals, point-to-plane ICP and its gate on real kitchen depth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rgbd_reloc.runtime.core.camera import Intrinsics
+from rgbd_reloc.runtime.core.geometry import backproject_depth, rotation_error_deg, rotvec_to_R, se3, translation_error
+from rgbd_reloc.runtime.features.base import Features
+from rgbd_reloc.runtime.io.frames import open_frames
+from rgbd_reloc.runtime.pose.config import PoseConfig
+from rgbd_reloc.runtime.pose.estimate import estimate_pose
+from rgbd_reloc.runtime.pose.icp import (
+    IcpConfig,
+    _target,
+    downsample_depth,
+    evaluate,
+    localize_depth,
+    points_and_normals,
+    query_points,
+    refine_pose,
+)
+from rgbd_reloc.runtime.pose.view import KeyframeView
+
+INTR = Intrinsics(640, 480, 585.0, 585.0, 320.0, 240.0)
+
+
+def _plane_depth(intr, n=(0.2, -0.1, -1.0), d=2.0):
+    """Depth of the plane n.X + d = 0 seen by the camera (metres)."""
+    n = np.asarray(n, float)
+    u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    ray = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], -1)
+    return (-d / (ray @ n)).astype(np.float32), n / np.linalg.norm(n)
+
+
+def test_downsampled_depth_stays_on_the_plane():
+    depth, n = _plane_depth(INTR)
+    small, sintr = downsample_depth(depth, INTR, 4)
+    assert small.shape == (120, 160) and (sintr.width, sintr.height) == (160, 120)
+    P = backproject_depth(small, sintr).reshape(-1, 3)
+    # plane n.X + 2 = 0 (n unnormalised above): distances of the lifted small pixels to it
+    dist = P @ n + 2.0 / np.linalg.norm((0.2, -0.1, -1.0))
+    assert np.abs(dist).max() < 2e-3
+    with pytest.raises(ValueError, match="even integer"):
+        downsample_depth(depth, INTR, 3)
+
+
+def test_downsampling_rejects_holes_and_edges():
+    depth = np.full((480, 640), 2.0, np.float32)
+    depth[:, 320:] = 3.0          # a step edge
+    depth[100:104, 100:104] = 0   # a hole covering the centre of one block
+    small, _ = downsample_depth(depth, INTR, 4)
+    assert small[25, 25] == 0
+    assert (small[:, :80] == 2.0).sum() > 0.95 * 120 * 80
+    assert set(np.unique(small)) <= {0.0, 2.0, 3.0}
+
+
+def test_normals_of_a_plane_face_the_camera():
+    depth, n = _plane_depth(INTR.scaled(160, 120))
+    P, N, valid = points_and_normals(depth, INTR.scaled(160, 120))
+    assert valid[1:-1, 1:-1].all() and not valid[0].any()
+    normals = N[valid]
+    expect = n if (n @ P[60, 80]) < 0 else -n
+    assert np.abs(normals @ expect - 1).max() < 1e-6
+
+
+# --------------------------------------------------------------------------- real kitchen depth
+
+QUERY = 430
+NEAR = (424, 436)
+FAR = (700, 712, 724)
+
+
+@pytest.fixture(scope="module")
+def kitchen(kitchen_dir):
+    return open_frames(kitchen_dir)
+
+
+def _view(fr):
+    small, sintr = downsample_depth(fr.depth(), fr.intrinsics, 4)
+    empty = Features.empty(128)
+    return KeyframeView(fr.name, fr.pose, empty, np.zeros((0, 3)), np.zeros(0, bool), small, sintr)
+
+
+@pytest.fixture(scope="module")
+def scene(kitchen):
+    q = kitchen[QUERY]
+    q.pose = q.pose
+    return dict(q=q, depth=q.depth(), near=[_view(kitchen[i]) for i in NEAR],
+                far=[_view(kitchen[i]) for i in FAR])
+
+
+def test_icp_recovers_a_perturbed_pose(scene):
+    q = scene["q"]
+    wrong = se3(rotvec_to_R(np.radians([3.0, -4.0, 2.0])), [0.06, -0.05, 0.04]) @ q.pose
+    assert translation_error(wrong, q.pose) > 0.08 and rotation_error_deg(wrong, q.pose) > 4.5
+    conf = IcpConfig()
+    T = refine_pose(scene["depth"], q.intrinsics, scene["near"], wrong, conf, all_levels=True)
+    assert translation_error(T, q.pose) < 0.02 and rotation_error_deg(T, q.pose) < 1.0
+    src = query_points(scene["depth"], q.intrinsics, 8)
+    targets = [_target(v) for v in scene["near"]]
+    before = evaluate(src, targets, wrong, conf.inlier_distance)
+    after = evaluate(src, targets, T, conf.inlier_distance)
+    assert after["fitness"] > 0.8 > before["fitness"] + 0.3
+    assert after["violation"] < 0.02 < before["violation"]
+
+
+def test_localize_depth_from_the_candidate_poses(scene):
+    q = scene["q"]
+    r = localize_depth(scene["depth"], q.intrinsics, scene["near"], IcpConfig())
+    assert r.ok, r.reason
+    assert translation_error(r.T_wc, q.pose) < 0.03 and rotation_error_deg(r.T_wc, q.pose) < 2.0
+    assert r.fitness > 0.8 and r.agreeing >= 1
+
+
+def test_icp_gate_rejects_the_wrong_place(scene):
+    q = scene["q"]
+    r = localize_depth(scene["depth"], q.intrinsics, scene["far"], IcpConfig())
+    assert not r.ok
+    assert r.reason.split(" (")[0] in ("depth does not fit the keyframes", "high depth residual",
+                                       "depth crosses keyframe free space", "geometry leaves the pose unconstrained")
+
+
+def test_estimate_pose_uses_icp_without_colour_features(scene):
+    q = scene["q"]
+    est = estimate_pose(Features.empty(128), scene["depth"], q.intrinsics, scene["near"], PoseConfig())
+    assert est.ok and est.method == "icp", est.reason
+    assert translation_error(est.T_wc, q.pose) < 0.03
+    est = estimate_pose(Features.empty(128), scene["depth"], q.intrinsics, scene["far"], PoseConfig())
+    assert not est.ok and est.method == "icp" and est.T_wc is None
+    est = estimate_pose(Features.empty(128), np.zeros_like(scene["depth"]), q.intrinsics, scene["near"],
+                        PoseConfig())
+    assert not est.ok and "no depth" in est.reason

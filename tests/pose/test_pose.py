@@ -1,0 +1,261 @@
+"""The pose stage on real kitchen frames with ground-truth poses: Kabsch, PnP fallback, the gate."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+from rgbd_reloc.runtime.core.geometry import (
+    lift_keypoints,
+    rotation_error_deg,
+    rotvec_to_R,
+    se3,
+    transform,
+    translation_error,
+)
+from rgbd_reloc.runtime.features.opencv import make_opencv_extractor
+from rgbd_reloc.runtime.io.frames import open_frames
+from rgbd_reloc.runtime.pose.config import PoseConfig
+from rgbd_reloc.runtime.pose.estimate import estimate_pose, inlier_spread
+from rgbd_reloc.runtime.pose.icp import downsample_depth
+from rgbd_reloc.runtime.pose.view import KeyframeView
+
+QUERY = 430
+NEAR = (416, 422, 438, 444)           # keyframes around the query (4-14 frames away)
+FAR = (700, 712, 724, 736)            # keyframes from another part of the kitchen (about 1.9 m away)
+
+
+@pytest.fixture(scope="module")
+def kitchen(kitchen_dir):
+    return open_frames(kitchen_dir)
+
+
+@pytest.fixture(scope="module", params=["sift", "orb"])
+def setup(request, kitchen):
+    ext = make_opencv_extractor(request.param, 2048)
+
+    def view(i):
+        fr = kitchen[i]
+        f = ext(fr.color())
+        depth = fr.depth()
+        P, valid = lift_keypoints(f.keypoints, depth, fr.intrinsics)
+        small, sintr = downsample_depth(depth, fr.intrinsics, 4)
+        T = fr.pose
+        return KeyframeView(fr.name, T, f, transform(T, P), valid, small, sintr)
+
+    q = kitchen[QUERY]
+    return dict(name=request.param, query=q, feats=ext(q.color()), depth=q.depth(),
+                near=[view(i) for i in NEAR], far=[view(i) for i in FAR])
+
+
+def _err(T, gt):
+    gt = gt
+    return translation_error(T, gt), rotation_error_deg(T, gt)
+
+
+def test_kabsch_pose_within_tolerance(setup):
+    q = setup["query"]
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    assert est.ok, est.reason
+    assert est.method == "kabsch" and est.reason == ""
+    te, re = _err(est.T_wc, q.pose)
+    assert te < 0.05 and re < 3.0
+    assert est.inliers >= 30 and 0 < est.confidence <= 1
+    assert est.num_correspondences >= est.inliers
+    assert set(est.support) <= {v.name for v in setup["near"]}
+    assert {"match", "kabsch"} <= set(est.timings)
+
+
+def test_pooling_beats_or_equals_the_single_nearest_keyframe(setup):
+    q = setup["query"]
+    conf = PoseConfig(early_inliers=0)        # pool every candidate
+    one = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"][:1], conf)
+    pooled = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], conf)
+    assert pooled.inliers > one.inliers
+    assert len(pooled.support) >= 2
+
+
+def test_gate_rejects_candidates_from_elsewhere(setup):
+    q = setup["query"]
+    conf = PoseConfig(method="features")
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["far"], conf)
+    assert not est.ok and est.T_wc is None
+    assert est.reason.split(" (")[0] in ("too few matches", "low inliers", "low inlier ratio",
+                                         "inliers too concentrated", "high residual",
+                                         "no consistent pose", "pose disagrees with its supporting keyframes")
+
+
+def test_gate_rejects_elsewhere_also_with_the_depth_fallback(setup):
+    q = setup["query"]
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["far"], PoseConfig())
+    assert not est.ok and est.T_wc is None
+    assert "depth-only" in est.reason
+
+
+def test_pnp_fallback_without_query_depth(setup):
+    q = setup["query"]
+    est = estimate_pose(setup["feats"], None, q.intrinsics, setup["near"], PoseConfig())
+    assert est.method == "pnp"
+    te, re = _err(est.T_attempt, q.pose)
+    assert te < 0.08 and re < 3.0
+    # the PnP gate's reprojection bound (3 px, calibrated with XFeat) passes SIFT here; ORB's
+    # coarser keypoints (3.6 px) are refused, with the reason
+    if setup["name"] == "sift":
+        assert est.ok, est.reason
+    else:
+        assert est.ok or est.reason.startswith("high reprojection error")
+
+
+def test_pnp_fallback_when_query_depth_is_too_sparse(setup):
+    q = setup["query"]
+    sparse = np.zeros_like(setup["depth"])
+    sparse[:8] = setup["depth"][:8]          # a strip of depth at the top only
+    est = estimate_pose(setup["feats"], sparse, q.intrinsics, setup["near"], PoseConfig(method="features"))
+    assert est.method == "pnp"
+    te, re = _err(est.T_attempt, q.pose)
+    assert te < 0.08 and re < 3.0
+    assert est.ok or (setup["name"] == "orb" and est.reason.startswith("high reprojection error"))
+
+
+def test_no_features_no_depth_gives_a_reason(setup):
+    q = setup["query"]
+    est = estimate_pose(setup["feats"].subset(slice(0, 0)), None, q.intrinsics, setup["near"], PoseConfig())
+    assert not est.ok and "no local features" in est.reason
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, [], PoseConfig())
+    assert not est.ok and est.reason == "no candidate keyframes"
+
+
+def test_depth_of_the_wrong_size_is_refused(setup):
+    q = setup["query"]
+    with pytest.raises(ValueError, match="intrinsics say 640x480"):
+        estimate_pose(setup["feats"], setup["depth"][:100], q.intrinsics, setup["near"], PoseConfig())
+
+
+def test_estimate_is_deterministic(setup):
+    q = setup["query"]
+    a = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    b = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    assert np.array_equal(a.T_wc, b.T_wc) and a.inliers == b.inliers
+
+
+def test_inlier_spread_is_small_for_a_line_and_large_for_a_plane():
+    rng = np.random.default_rng(0)
+    line = np.outer(rng.uniform(-1, 1, 200), [1.0, 0.5, 0.2]) + 0.001 * rng.normal(size=(200, 3))
+    plane = np.c_[rng.uniform(-0.5, 0.5, (200, 2)), np.zeros(200)]
+    plane = transform(se3(rotvec_to_R([0.3, 0.2, 0.1]), [1, 2, 3]), plane)
+    assert inlier_spread(line) < 0.01
+    assert 0.2 < inlier_spread(plane) < 0.35
+
+
+def test_keyframe_view_refuses_inconsistent_arrays(setup):
+    kf = setup["near"][0]
+    with pytest.raises(ValueError, match="keypoints but points_w"):
+        KeyframeView(kf.name, kf.T_wc, kf.features, kf.points_w[:-1], kf.valid, kf.depth, kf.depth_intrinsics)
+    with pytest.raises(ValueError, match="its intrinsics say 160x120"):
+        KeyframeView(kf.name, kf.T_wc, kf.features, kf.points_w, kf.valid, kf.depth[:-1], kf.depth_intrinsics)
+
+
+def test_early_exit_matches_one_keyframe_when_it_is_enough(setup):
+    """A strong first candidate ends matching there: fewer correspondences, the same pose within mm."""
+    q = setup["query"]
+    full = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig(early_inliers=0))
+    early = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"],
+                          PoseConfig(early_inliers=30, early_ratio=0.2))
+    assert full.ok and early.ok, (full.reason, early.reason)
+    assert full.details["early_exit"] == 0 and early.details["early_exit"] == 1
+    assert set(early.support) == {setup["near"][0].name}
+    assert early.num_correspondences < full.num_correspondences
+    te, re = _err(early.T_wc, q.pose)
+    assert te < 0.05 and re < 3.0
+    assert translation_error(early.T_wc, full.T_wc) < 0.02
+
+
+def test_early_exit_falls_back_to_pooling_when_the_first_keyframe_is_weak(setup):
+    """An unreachable bar: every candidate is matched, and the result equals plain pooling."""
+    q = setup["query"]
+    full = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig(early_inliers=0))
+    tried = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"],
+                          PoseConfig(early_inliers=100000))
+    assert tried.details["early_exit"] == 0
+    assert tried.num_correspondences == full.num_correspondences
+    assert np.allclose(tried.T_attempt, full.T_attempt)
+
+
+def test_refinement_aligns_to_the_supporting_keyframes(setup):
+    """After an early exit the depth refinement aligns to the first keyframe alone ("support"),
+    "all" to every candidate: both refine (the ICP moved the pose) and agree within 1 cm, each
+    within 5 cm / 3 deg of the ground truth; the depth check still sees every candidate."""
+    q = setup["query"]
+    conf = PoseConfig(early_inliers=30, early_ratio=0.2, refine_check=False)
+    sup = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], conf)
+    every = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"],
+                          replace(conf, refine_targets="all"))
+    for est in (sup, every):
+        assert est.ok and est.details["early_exit"] == 1 and est.details.get("icp_refined") == 1, est.reason
+        te, re = _err(est.T_wc, q.pose)
+        assert te < 0.05 and re < 3.0
+        assert "depth_fitness" in est.details
+    assert translation_error(sup.T_wc, every.T_wc) < 0.01
+    with pytest.raises(ValueError, match="refine_targets"):
+        estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], replace(conf, refine_targets="one"))
+
+
+def _scaled_world(setup, s: float):
+    """The query and its candidates in a world s times the size: points, depth and translations."""
+    def scale_T(T):
+        T = np.array(T, np.float64)
+        T[:3, 3] *= s
+        return T
+    views = [KeyframeView(v.name, scale_T(v.T_wc), v.features, np.asarray(v.points_w) * s, v.valid,
+                          np.asarray(v.depth) * s, v.depth_intrinsics) for v in setup["near"]]
+    return views, setup["depth"] * s, scale_T(setup["query"].pose)
+
+
+@pytest.mark.parametrize("s", [0.3, 3.0])
+def test_the_same_decision_at_another_scale(setup, s):
+    """A desk (0.3x the kitchen) or a hall (3x): every tolerance follows the scene's range, so the
+    pose passes the gate there too and its error is the kitchen's, scaled (within 2 cm at the
+    kitchen's range: depth-edge tests in lifting and the ICP's noise weights are the sensor's, not scaled)."""
+    q = setup["query"]
+    ref = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    views, depth, gt = _scaled_world(setup, s)
+    est = estimate_pose(setup["feats"], depth, q.intrinsics, views, PoseConfig())
+    assert ref.ok and est.ok, (ref.reason, est.reason)
+    assert abs(est.details["keyframe_distance"] / s - ref.details["keyframe_distance"]) < 0.03
+    te, re = _err(est.T_wc, gt)
+    te0, re0 = _err(ref.T_wc, q.pose)
+    assert abs(te / s - te0) < 0.02 and abs(re - re0) < 0.5, (te / s, te0, re, re0)
+    assert abs(est.spread / s - ref.spread) < 0.01 * ref.spread + 1e-3
+
+
+def test_a_refinement_the_colour_image_disagrees_with_is_not_reported(setup):
+    """Depth taken while the camera turned (the query depth warped by 1.5 degrees): ICP follows the
+    depth's instant; the feature inliers' reprojection in the colour image says so, and the
+    reported pose is the colour's, nearer the ground truth than the refined one."""
+    q = setup["query"]
+    intr = q.intrinsics
+    d = setup["depth"]
+    v, u = np.nonzero(d > 0)
+    z = d[v, u].astype(np.float64)
+    P = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], 1)
+    R = rotvec_to_R(np.radians([0.0, 1.5, 0.0]))
+    Pc = P @ R.T
+    uu = np.rint(intr.fx * Pc[:, 0] / Pc[:, 2] + intr.cx).astype(int)
+    vv = np.rint(intr.fy * Pc[:, 1] / Pc[:, 2] + intr.cy).astype(int)
+    ok = (uu >= 0) & (uu < intr.width) & (vv >= 0) & (vv < intr.height)
+    warped = np.zeros_like(d)
+    order = np.argsort(-Pc[ok, 2])                      # far first, so that the nearest is written last
+    warped[vv[ok][order], uu[ok][order]] = Pc[ok, 2][order].astype(np.float32)
+    warped = np.where(warped > 0, warped, cv2.dilate(warped, np.ones((3, 3), np.uint8)))
+    checked = estimate_pose(setup["feats"], warped, intr, setup["near"], PoseConfig())
+    unchecked = estimate_pose(setup["feats"], warped, intr, setup["near"], PoseConfig(refine_check=False))
+    assert checked.ok and unchecked.ok, (checked.reason, unchecked.reason)
+    assert checked.details["refine_why"].startswith("refused")
+    assert unchecked.details["icp_refined"] == 1
+    assert _err(checked.T_wc, q.pose)[1] < _err(unchecked.T_wc, q.pose)[1]
+    # reported: the colour image's own pose (PnP from the refined one) or the feature pose
+    assert checked.details["reprojection_mixed_px"] < checked.details["reprojection_refined_px"]
+    kabsch = estimate_pose(setup["feats"], warped, intr, setup["near"],
+                           PoseConfig(refine_check=True, refused_refinement="kabsch"))
+    assert kabsch.ok and kabsch.details["icp_refined"] == 0
