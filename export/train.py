@@ -207,6 +207,8 @@ def train_global(frames, out_dir, config: TrainConfig | None = None, *, resume: 
 
     ``config`` (None: ``TrainConfig()``) with ``changes`` applied field by field."""
     c = replace(config or TrainConfig(), **changes)
+    for f in ([frames] if isinstance(frames, (str, Path)) else frames):
+        open_frames(f)          # a malformed or empty folder is reported before any model is loaded
     modality, conf_name, epochs, batch, lr, margin = c.modality, c.conf_name, c.epochs, c.batch, c.lr, c.margin
     negatives, seed, xfeat_weights, whiten, max_frames, stride = (c.negatives, c.seed, c.xfeat_weights, c.whiten,
                                                                    c.max_frames, c.stride)

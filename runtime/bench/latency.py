@@ -66,16 +66,23 @@ def _percentiles(xs) -> dict:
     return {"median": round(float(np.median(a)), 2), "p90": round(float(np.percentile(a, 90)), 2)}
 
 
-def run_one(queries: str, map_path: str, features: str | None, threads: int | None, alpha, topk: int,
-            limit: int, warmup: int = 3, precision: str | None = None, engine: str = "auto",
-            parallel: bool | None = None, part: int = 0, parts: int = 1) -> dict:
-    """Measure one configuration in this process (called in the child), on share ``part`` of
-    ``parts`` of the ``limit`` queries; ``stages_raw`` keeps every query's stage times."""
+# The LocalizerConfig fields a latency configuration may set (the rest keep their defaults).
+CONFIG_FIELDS = ("features", "threads", "alpha", "topk", "precision", "engine", "parallel")
+
+
+def run_one(queries: str, map_path: str, config: dict, limit: int, warmup: int = 3, part: int = 0,
+            parts: int = 1) -> dict:
+    """Measure one configuration (``LocalizerConfig`` fields, as JSON) in this process (called in
+    the child), on share ``part`` of ``parts`` of the ``limit`` queries; ``stages_raw`` keeps every
+    query's stage times."""
     import cv2
 
+    from ..config import LocalizerConfig
     from ..io.frames import open_frames
     from ..localizer import Localizer
     from ..map.format import load_map
+    conf = LocalizerConfig(**config)
+    threads = conf.threads
     if threads:
         cv2.setNumThreads(int(threads))
     rss_start = rss_mib()
@@ -83,9 +90,7 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     load_map(map_path)
     map_load_ms = (time.perf_counter() - t) * 1e3
     t = time.perf_counter()
-    kw = {} if precision is None else {"precision": precision}
-    loc = Localizer.from_map(map_path, features=features, alpha=alpha, topk=topk, threads=threads, engine=engine,
-                             parallel=parallel, **kw)
+    loc = Localizer.from_map(map_path, conf)
     load_ms = (time.perf_counter() - t) * 1e3
     rss_loaded = rss_mib()
     src = open_frames(queries)
@@ -109,7 +114,7 @@ def run_one(queries: str, map_path: str, features: str | None, threads: int | No
     size = map_disk_bytes(map_path)
     rss_end = rss_mib()
     loc.close()
-    return {"features": loc.extractor.name, "threads": threads, "alpha": alpha, "topk": topk,
+    return {"features": loc.extractor.name, "threads": threads, "alpha": conf.alpha, "topk": conf.topk,
             "precision": loc.map.header.get("precision", "fp32"), "engine": loc.engine, "parallel": loc.parallel,
             "queries": len(frames), "localized": ok, "map_keyframes": K,
             "map_load_ms": round(map_load_ms, 1), "localizer_load_ms": round(load_ms, 1),
@@ -223,10 +228,8 @@ def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, l
         for i, c in enumerate(configs):
             key = (c["features"], c.get("precision") or "fp32")
             mp = map_for[key] if key in map_for else map_for[c["features"]]
-            spec = {"queries": str(queries), "map_path": str(mp), "features": c["features"],
-                    "threads": c.get("threads"), "alpha": c.get("alpha", 0.5), "topk": c.get("topk", 5),
-                    "limit": limit, "precision": c.get("precision"), "engine": c.get("engine", "auto"),
-                    "parallel": c.get("parallel"), "part": rnd, "parts": rounds}
+            spec = {"queries": str(queries), "map_path": str(mp), "limit": limit, "part": rnd, "parts": rounds,
+                    "config": {k: c[k] for k in CONFIG_FIELDS if c.get(k) is not None}}
             env = dict(os.environ)
             if c.get("threads"):
                 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):

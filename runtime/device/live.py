@@ -29,7 +29,7 @@ from .oak import OakConfig
 LIVE_FORMAT = "rgbd-reloc-live/1"
 
 
-def format_result(sequence: int, timestamp: float, rec: dict) -> str:
+def _format_result(sequence: int, timestamp: float, rec: dict) -> str:
     """The line printed for one frame."""
     head = f"{sequence:6d} t={timestamp:.3f}"
     ms = rec.get("timings_ms", {}).get("total")
@@ -109,7 +109,7 @@ def run_live(map_path, config: LocalizerConfig | None = None, out_dir=None, reco
                             except RelocError as e:  # a frame the localizer refuses: recorded, and we go on
                                 rec.update({"ok": False, "status": "error", "reason": str(e), "pose": None,
                                             "retrieved": []})
-                            print(format_result(fr.sequence, t, rec), file=out, flush=True)
+                            print(_format_result(fr.sequence, t, rec), file=out, flush=True)
                             if res_f is not None:
                                 res_f.write(json.dumps(rec) + "\n")
                                 res_f.flush()
@@ -138,7 +138,7 @@ def run_live(map_path, config: LocalizerConfig | None = None, out_dir=None, reco
     return 0
 
 
-__all__ = ["run_live", "format_result"]
+__all__ = ["run_live", "_format_result"]
 
 
 def _settings(config: LocalizerConfig) -> dict:

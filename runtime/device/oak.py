@@ -143,13 +143,13 @@ def imgframe_to_depth_raw(frame) -> np.ndarray:
     return np.ascontiguousarray(rows).view("<u2").reshape(h, w).astype(np.uint16, copy=True)
 
 
-def depth_raw_to_metres(raw: np.ndarray, units_per_metre: float = DEPTH_UNITS_PER_METRE) -> np.ndarray:
+def _depth_raw_to_metres(raw: np.ndarray, units_per_metre: float = DEPTH_UNITS_PER_METRE) -> np.ndarray:
     return (np.asarray(raw, dtype=np.float32) / np.float32(units_per_metre)).astype(np.float32)
 
 
 def imgframe_to_depth(frame, units_per_metre: float = DEPTH_UNITS_PER_METRE) -> np.ndarray:
     """A RAW16 depth ImgFrame -> HxW float32 metres, 0 where invalid."""
-    return depth_raw_to_metres(imgframe_to_depth_raw(frame), units_per_metre)
+    return _depth_raw_to_metres(imgframe_to_depth_raw(frame), units_per_metre)
 
 
 def imgframe_timestamp(frame, clock: str = "host") -> float:
@@ -207,7 +207,7 @@ def _stamp(f, timestamp: float, sequence: int, intrinsics: Intrinsics | None) ->
 SOCKET_ALIASES = {"rgb": "CAM_A", "color": "CAM_A", "colour": "CAM_A", "left": "CAM_B", "right": "CAM_C"}
 
 
-def board_socket(socket):
+def _board_socket(socket):
     """A dai.CameraBoardSocket from itself, its name ('CAM_A') or an alias ('rgb', 'left', 'right')."""
     dai = import_depthai()
     if isinstance(socket, dai.CameraBoardSocket):
@@ -248,7 +248,7 @@ def intrinsics_from_calibration(calib, socket="CAM_A", width: int | None = None,
     if isinstance(calib, (str, Path)):
         source = str(calib)
         calib = load_calibration(calib)
-    sock = board_socket(socket)
+    sock = _board_socket(socket)
     if not calib.hasCameraCalibration(sock):
         raise DeviceError(f"{source}: no intrinsics for camera socket {sock.name}")
     K0, w0, h0 = calib.getDefaultIntrinsics(sock)
@@ -267,7 +267,7 @@ def intrinsics_from_calibration(calib, socket="CAM_A", width: int | None = None,
     return Intrinsics(width, height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
 
 
-def list_devices(timeout: float = 2.0) -> list:
+def _list_devices(timeout: float = 2.0) -> list:
     """Available devices (dai.DeviceInfo), asked in a worker thread so that a stuck search cannot hang us."""
     dai = import_depthai()
     box: dict = {}
@@ -299,7 +299,7 @@ def require_device(timeout: float = 2.0, device_id: str | None = None):
     """The DeviceInfo of an attached OAK (the one named ``device_id`` if given), or one clear DeviceError
     within ``timeout`` seconds. Lists devices first; never opens one, so it never blocks on a boot."""
     t0 = time.monotonic()
-    devices = list_devices(timeout)
+    devices = _list_devices(timeout)
     if not devices:
         raise DeviceError(f"no OAK device found (depthai {import_depthai().__version__} lists none after "
                        f"{time.monotonic() - t0:.1f} s): connect the camera (USB3 cable and port; on Linux "
@@ -357,7 +357,7 @@ class RgbdFrame:
 
     @property
     def depth(self) -> np.ndarray:
-        return depth_raw_to_metres(self.depth_raw)
+        return _depth_raw_to_metres(self.depth_raw)
 
 
 def group_to_rgbd(group, fallback_intrinsics: Intrinsics | None = None, color_key: str = "color",
@@ -415,13 +415,13 @@ def build_rgbd_pipeline(pipeline, conf: OakConfig, platform=None):
     """
     dai = import_depthai()
     conf.check()
-    cs = board_socket(conf.color_socket)
+    cs = _board_socket(conf.color_socket)
     cam = pipeline.create(dai.node.Camera).build(cs)
     kwargs = dict(resizeMode=dai.ImgResizeMode.CROP, fps=float(conf.fps), enableUndistortion=bool(conf.undistort))
     ctype = getattr(dai.ImgFrame.Type, conf.color_type) if conf.color_type else None
     color_out = cam.requestOutput((conf.width, conf.height), ctype, **kwargs)
-    left = pipeline.create(dai.node.Camera).build(board_socket(conf.left_socket))
-    right = pipeline.create(dai.node.Camera).build(board_socket(conf.right_socket))
+    left = pipeline.create(dai.node.Camera).build(_board_socket(conf.left_socket))
+    right = pipeline.create(dai.node.Camera).build(_board_socket(conf.right_socket))
     stereo = pipeline.create(dai.node.StereoDepth)
     stereo.setDefaultProfilePreset(getattr(dai.node.StereoDepth.PresetMode, conf.preset))
     stereo.setLeftRightCheck(True)

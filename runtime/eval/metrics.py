@@ -17,7 +17,7 @@ from ..core.geometry import rotation_error_deg, translation_error
 RETRIEVAL_T, RETRIEVAL_R = 0.30, 30.0
 
 
-def pose_errors(T_est, T_gt) -> tuple[float, float]:
+def _pose_errors(T_est, T_gt) -> tuple[float, float]:
     """(translation metres, rotation degrees); (inf, inf) when there is no estimate."""
     if T_est is None:
         return math.inf, math.inf
@@ -37,7 +37,7 @@ def evaluate(results: list[dict], ground_truth: dict, keyframe_poses: dict | Non
     for r in rows:
         gt = np.asarray(ground_truth[r["name"]])
         pose = r.get("pose") if r.get("ok") else None
-        t, a = pose_errors(None if pose is None else np.asarray(pose, dtype=np.float64), gt)
+        t, a = _pose_errors(None if pose is None else np.asarray(pose, dtype=np.float64), gt)
         te.append(t)
         re_.append(a)
         reported.append(pose is not None)

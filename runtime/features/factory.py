@@ -13,7 +13,7 @@ def _check_precision(precision: str) -> str:
     return precision
 
 
-def local_model_path(name: str, precision: str = "fp32") -> Path | None:
+def _local_model_path(name: str, precision: str = "fp32") -> Path | None:
     """The installed ONNX file of a learned local backend (models/), or None when it is not installed."""
     from ..inference.onnx_model import default_model_path
     try:
@@ -24,7 +24,7 @@ def local_model_path(name: str, precision: str = "fp32") -> Path | None:
 
 def default_features() -> str:
     """``xfeat`` when its ONNX model is installed, else OpenCV ``sift``."""
-    return "xfeat" if local_model_path("xfeat") is not None else "sift"
+    return "xfeat" if _local_model_path("xfeat") is not None else "sift"
 
 
 def make_local_extractor(name: str, max_features: int = 2000, threads: int | None = None,
@@ -42,7 +42,7 @@ def make_local_extractor(name: str, max_features: int = 2000, threads: int | Non
         from .opencv import make_opencv_extractor
         return make_opencv_extractor(name, max_features)
     if name in ONNX_FEATURES:
-        path = local_model_path(name, precision)
+        path = _local_model_path(name, precision)
         if path is None:
             raise ModelError(f"local backend {name!r}: no {precision} ONNX model installed in models/ "
                              f"(reloc-export writes it); OpenCV backends need none: {', '.join(OPENCV_FEATURES)}")

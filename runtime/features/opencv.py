@@ -28,7 +28,7 @@ from .base import Features
 NAMES = ("sift", "asift", "orb")
 
 
-def to_gray(color_bgr: np.ndarray) -> np.ndarray:
+def _to_gray(color_bgr: np.ndarray) -> np.ndarray:
     img = np.asarray(color_bgr)
     if img.ndim == 2:
         return img
@@ -112,7 +112,7 @@ class OpenCVExtractor:
         return 32 if self.binary else 128
 
     def __call__(self, color_bgr: np.ndarray) -> Features:
-        gray = to_gray(color_bgr)
+        gray = _to_gray(color_bgr)
         if self.normalize:
             gray = stretch_contrast(gray)
         kps, desc = self._detector.detectAndCompute(gray, None)

@@ -23,7 +23,7 @@ def _settings_sha(d: dict) -> str:
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
-def gray_thumbnail(color_bgr: np.ndarray, width: int = THUMB_W, height: int = THUMB_H) -> np.ndarray:
+def _gray_thumbnail(color_bgr: np.ndarray, width: int = THUMB_W, height: int = THUMB_H) -> np.ndarray:
     """Area-averaged float32 gray thumbnail (0-255 scale) of a BGR or gray uint8 image."""
     img = np.asarray(color_bgr)
     if img.ndim == 3:
@@ -31,7 +31,7 @@ def gray_thumbnail(color_bgr: np.ndarray, width: int = THUMB_W, height: int = TH
     return cv2.resize(img.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
 
 
-def depth_thumbnail(depth_m: np.ndarray, width: int = THUMB_W, height: int = THUMB_H) -> tuple[np.ndarray, np.ndarray]:
+def _depth_thumbnail(depth_m: np.ndarray, width: int = THUMB_W, height: int = THUMB_H) -> tuple[np.ndarray, np.ndarray]:
     """Valid-aware mean depth per cell (0 where a cell holds no valid pixel) and each cell's valid share."""
     d = np.asarray(depth_m, dtype=np.float32)
     valid = (d > 0).astype(np.float32)
@@ -77,7 +77,7 @@ class ThumbnailRGB(_Thumbnail):
         self.dim = self.width * self.height
 
     def __call__(self, color_bgr: np.ndarray) -> np.ndarray:
-        t = gray_thumbnail(color_bgr, self.width, self.height)
+        t = _gray_thumbnail(color_bgr, self.width, self.height)
         if self.blur_sigma > 0:
             t = cv2.GaussianBlur(t, (0, 0), self.blur_sigma)
         return _unit(t)
@@ -96,7 +96,7 @@ class ThumbnailDepth(_Thumbnail):
         self.dim = self.width * self.height
 
     def __call__(self, depth_m: np.ndarray) -> np.ndarray:
-        mean, w = depth_thumbnail(depth_m, self.width, self.height)
+        mean, w = _depth_thumbnail(depth_m, self.width, self.height)
         ok = w > 0.25
         if not ok.any():
             return _unit(np.zeros(self.dim, np.float32))

@@ -49,7 +49,7 @@ class Resize:
         return (uv + 0.5) * s - 0.5
 
 
-def network_size(height: int, width: int, size_rule: dict) -> tuple[int, int]:
+def _network_size(height: int, width: int, size_rule: dict) -> tuple[int, int]:
     """(net_h, net_w) of an image of the given size under ``size_rule``."""
     mode = size_rule.get("mode")
     if mode == "fixed":
@@ -84,7 +84,7 @@ def prepare_color(image_bgr: np.ndarray, meta: dict) -> tuple[np.ndarray, Resize
     inp = meta["input"]
     channels = inp.get("channels", "rgb")
     h0, w0 = img.shape[:2]
-    hn, wn = network_size(h0, w0, meta["size_rule"])
+    hn, wn = _network_size(h0, w0, meta["size_rule"])
     if channels not in ("gray", "rgb", "bgr"):
         raise ModelError(f"model input channels {channels!r} is not a colour layout")
     if channels == "gray" and img.shape[2] == 3:
@@ -148,7 +148,7 @@ def prepare_depth(depth_m: np.ndarray, meta: dict) -> tuple[np.ndarray, Resize]:
     if d.ndim != 2:
         raise InputError(f"depth image must be HxW, got shape {d.shape}")
     h0, w0 = d.shape
-    hn, wn = network_size(h0, w0, meta["size_rule"])
+    hn, wn = _network_size(h0, w0, meta["size_rule"])
     v, valid = depth_to_unit(d, meta["depth"])
     if (hn, wn) != (h0, w0):
         # Average valid pixels only, so invalid holes do not bleed into their neighbours.

@@ -51,7 +51,7 @@ class Frame:
             self.name = f"{self.index:06d}"
 
     def color(self) -> np.ndarray:
-        img = read_color(self.color_path)
+        img = _read_color(self.color_path)
         _check_size(img, self.intrinsics, self.color_path)
         return img
 
@@ -59,7 +59,7 @@ class Frame:
         """The stored uint16 depth image (invalid values as stored)."""
         if self.depth_path is None:
             raise FrameError(f"frame {self.name}: no depth image")
-        d = read_depth_raw(self.depth_path)
+        d = _read_depth_raw(self.depth_path)
         _check_size(d, self.intrinsics, self.depth_path)
         return d
 
@@ -95,7 +95,7 @@ def _decoder():
     return _DECODER[0]
 
 
-def read_color(path: Path) -> np.ndarray:
+def _read_color(path: Path) -> np.ndarray:
     if not Path(path).is_file():
         raise FrameError(f"{path}: colour image not found")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -104,7 +104,7 @@ def read_color(path: Path) -> np.ndarray:
     return img
 
 
-def read_depth_raw(path: Path) -> np.ndarray:
+def _read_depth_raw(path: Path) -> np.ndarray:
     if not Path(path).is_file():
         raise FrameError(f"{path}: depth image not found")
     d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -249,7 +249,7 @@ def _read_tum_list(path: Path) -> list[tuple[float, str]]:
     return out
 
 
-def tum_intrinsics(root: Path, camera: str | None, width: int = 640, height: int = 480) -> Intrinsics:
+def _tum_intrinsics(root: Path, camera: str | None, width: int = 640, height: int = 480) -> Intrinsics:
     """intrinsics.json beside the data, else the published freiburg values (by flag or folder name)."""
     j = root / "intrinsics.json"
     if j.is_file():
@@ -272,7 +272,7 @@ def tum_intrinsics(root: Path, camera: str | None, width: int = 640, height: int
 def _open_tum(root: Path, camera: str | None) -> FrameSource:
     rgb = _read_tum_list(root / "rgb.txt")
     dep = _read_tum_list(root / "depth.txt")
-    intr = tum_intrinsics(root, camera)
+    intr = _tum_intrinsics(root, camera)
     dts = np.array([t for t, _ in dep])
     gt_path = root / "groundtruth.txt"
     gts, gTs = _read_traj(gt_path) if gt_path.is_file() else (np.zeros(0), np.zeros((0, 4, 4)))

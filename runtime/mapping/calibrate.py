@@ -187,7 +187,7 @@ def _passes(ev: dict, method: str, conf, mult: dict) -> bool:
             and ev["min_rival_margin"] >= c.min_rival_margin * mult.get("min_rival_margin", 1.0))
 
 
-def choose_gate(attempts: list[tuple[str, dict, bool]], conf) -> dict:
+def _choose_gate(attempts: list[tuple[str, dict, bool]], conf) -> dict:
     """Per method, the multipliers (``GATE_GRID``) under which no wrong attempt passes with the most
     correct ones passing (the shipped gate when it already lets no wrong one through), and the
     figures: attempts, correct, passing the shipped gate and the chosen one (correct, wrong)."""
@@ -220,7 +220,7 @@ def choose_gate(attempts: list[tuple[str, dict, bool]], conf) -> dict:
 
 def calibrate_gate(views: list, frames, intrinsics, extractor, conf, median_depth: float,
                    n: int = GATE_FRAMES, seed: int = 0, progress=None) -> dict:
-    """The gate of a map, chosen on its own keyframes (``choose_gate``). ``views``: every keyframe's
+    """The gate of a map, chosen on its own keyframes (``_choose_gate``). ``views``: every keyframe's
     ``KeyframeView``; ``frames(k)``: keyframe k's (colour, depth) at full resolution; ``conf``: the
     pose configuration at the map's scale. Each held-out keyframe is a query against its nearest
     other keyframes (its sequence neighbours and those nearer than ``EXCLUDE_REL`` of the map's
@@ -261,5 +261,5 @@ def calibrate_gate(views: list, frames, intrinsics, extractor, conf, median_dept
             good = (cands is near and translation_error(est.T_attempt, T[k]) <= 0.05 * s
                     and rotation_error_deg(est.T_attempt, T[k]) <= 5.0)
             attempts.append((est.method, ev, bool(good)))
-    out = choose_gate(attempts, conf)
+    out = _choose_gate(attempts, conf)
     return {"calibrated": True, "held_out": len(pick), "methods": out}

@@ -106,7 +106,7 @@ def scale_factor(median_depth: float | None, ref_depth: float) -> float:
     return float(min(max(float(median_depth) / ref_depth, SCALE_RANGE[0]), SCALE_RANGE[1]))
 
 
-def depth_scale_factor(depth: np.ndarray | None, ref_depth: float) -> float:
+def _depth_scale_factor(depth: np.ndarray | None, ref_depth: float) -> float:
     """``scale_factor`` of a depth image's median valid depth (1 without valid depth)."""
     if depth is None:
         return 1.0
@@ -117,11 +117,11 @@ def depth_scale_factor(depth: np.ndarray | None, ref_depth: float) -> float:
 
 
 def for_query(conf: PoseConfig, depth: np.ndarray | None) -> PoseConfig:
-    """``conf`` scaled to this query's range (``depth_scale_factor``); unchanged when its scale is
+    """``conf`` scaled to this query's range (``_depth_scale_factor``); unchanged when its scale is
     already fixed (as the Localizer fixes it to the map's)."""
     if conf.scale is not None:
         return conf
-    return scaled(conf, depth_scale_factor(depth, conf.ref_depth))
+    return scaled(conf, _depth_scale_factor(depth, conf.ref_depth))
 
 
 POSE_PRESETS = ("default", "baseline")

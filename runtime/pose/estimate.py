@@ -108,7 +108,7 @@ def _keyframe_agreement(T_wc: np.ndarray, candidates, support_idx) -> tuple[floa
     return best_d, best_a
 
 
-def confidence_from_evidence(inliers: int, inlier_ratio: float, spread: float, conf: PoseConfig,
+def _confidence_from_evidence(inliers: int, inlier_ratio: float, spread: float, conf: PoseConfig,
                              min_spread: float | None = None) -> float:
     """A score in [0, 1) that grows with the inlier count, the inlier ratio and the spread.
 
@@ -443,7 +443,7 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     support_idx, counts = np.unique(ci[inl], return_counts=True)
     support = {cands[c].name: int(k) for c, k in zip(support_idx, counts)}
     d_kf, a_kf = _keyframe_agreement(T, cands, support_idx)
-    confidence = confidence_from_evidence(uniq, ratio, spread, conf, min_spread=min_spread)
+    confidence = _confidence_from_evidence(uniq, ratio, spread, conf, min_spread=min_spread)
     details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf, "inlier_range": at_range * conf.ref_depth}
     dev = None
     if conf.depth_check and method == "kabsch" and scene.usable:

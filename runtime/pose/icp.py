@@ -280,7 +280,7 @@ class DepthQuery:
     @cached_property
     def stack(self) -> _Stack | None:
         """The candidates' targets stacked (None when no candidate has depth), built on first use."""
-        targets = [_target(c) for c in self.candidates if has_depth(c)]
+        targets = [_target(c) for c in self.candidates if _has_depth(c)]
         return _Stack(targets) if targets else None
 
     def subset(self, which) -> "DepthQuery":
@@ -303,7 +303,7 @@ class DepthQuery:
         """Whether ICP can run at all: the query has a valid depth pixel and a candidate has depth
         (computed once: refinement, depth check and the depth-only fallback all ask)."""
         return (self.depth is not None and bool((np.asarray(self.depth) > 0).any())
-                and any(has_depth(c) for c in self.candidates))
+                and any(_has_depth(c) for c in self.candidates))
 
     def points(self, stride: int) -> np.ndarray:
         """``query_points`` of the query depth at this stride (computed once)."""
@@ -313,7 +313,7 @@ class DepthQuery:
         return self._points[s]
 
 
-def has_depth(kf) -> bool:
+def _has_depth(kf) -> bool:
     """Whether a keyframe view has a depth image for ICP."""
     return kf.depth is not None and kf.depth_intrinsics is not None
 
@@ -416,7 +416,7 @@ def _skew(a: np.ndarray) -> np.ndarray:
                      np.stack([-a[:, 1], a[:, 0], z], -1)], 1)
 
 
-def align_joint(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, iterations: int,
+def _align_joint(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, iterations: int,
                 feat_cam: np.ndarray, feat_world: np.ndarray, huber: float = 0.02,
                 feat_huber: float = 0.03) -> np.ndarray:
     """Gauss-Newton on two kinds of evidence at once: point-to-plane distances of the query depth to
@@ -645,10 +645,10 @@ def refine_pose(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_i
 def refine_joint(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_init: np.ndarray,
                  feat_cam: np.ndarray, feat_world: np.ndarray, conf: IcpConfig | None = None,
                  scene: DepthQuery | None = None) -> np.ndarray | None:
-    """``align_joint`` over the last ``conf.refine_levels`` levels; None without usable depth."""
+    """``_align_joint`` over the last ``conf.refine_levels`` levels; None without usable depth."""
     conf = conf or IcpConfig()
     return _refine(query_depth, intrinsics, candidates, T_init, conf, _last_levels(conf),
-                   lambda src, tg, T, i: align_joint(src, tg, T, conf.thresholds[i], conf.iterations[i],
+                   lambda src, tg, T, i: _align_joint(src, tg, T, conf.thresholds[i], conf.iterations[i],
                                                      feat_cam, feat_world, conf.huber),
                    max_points=conf.refine_points, scene=scene)
 

@@ -51,7 +51,7 @@ def auto_alpha(stats: dict, calibration: dict) -> float:
     return float(min(1.0, max(0.0, a)))
 
 
-def pose_close(T_a: np.ndarray, T_b: np.ndarray, max_t: float = 0.3, max_r_deg: float = 30.0) -> bool:
+def _pose_close(T_a: np.ndarray, T_b: np.ndarray, max_t: float = 0.3, max_r_deg: float = 30.0) -> bool:
     return translation_error(T_a, T_b) <= max_t and rotation_error_deg(T_a, T_b) <= max_r_deg
 
 
@@ -129,7 +129,7 @@ def calibrate_alpha(map_rgb: np.ndarray, map_depth: np.ndarray, poses: np.ndarra
             "usable": int(len(keep))}
 
 
-def dim_noisy(img_bgr: np.ndarray, rng: np.random.Generator, brightness: float,
+def _dim_noisy(img_bgr: np.ndarray, rng: np.random.Generator, brightness: float,
               gamma: float = 1.2) -> np.ndarray:
     """A dimmed copy with shot and read noise (the sensor model of a dark room)."""
     x = brightness * (img_bgr.astype(np.float32) / 255.0) ** gamma * 255.0
@@ -157,5 +157,5 @@ def degraded_copies(img_bgr: np.ndarray, rng: np.random.Generator) -> list[tuple
         img, note = dark_modify(img_bgr, rng)
         out.append((img, f"dark {note}"))
     for b in DIM_LEVELS:
-        out.append((dim_noisy(img_bgr, rng, b, gamma=float(rng.uniform(1.0, 1.5))), f"dim {b:g}"))
+        out.append((_dim_noisy(img_bgr, rng, b, gamma=float(rng.uniform(1.0, 1.5))), f"dim {b:g}"))
     return out
