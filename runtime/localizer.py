@@ -94,6 +94,11 @@ class LocalizationResult:
                 "timings_ms": {k: round(float(v), 2) for k, v in self.timings.items()}}
 
 
+# A query depth whose median exceeds this is not in metres (an RGB-D camera sees a few metres; a
+# millimetre image of a room has a median in the thousands).
+MAX_MEDIAN_DEPTH_M = 100.0
+
+
 class Localizer:
     """Relocalizes RGB-D frames in one map. Build with ``from_map``; call ``localize`` per frame."""
 
@@ -225,12 +230,20 @@ class Localizer:
         depth = np.asarray(depth_m)
         if depth.ndim != 2 or depth.shape != (intr.height, intr.width):
             raise InputError(f"depth must be HxW like the colour ({intr.width}x{intr.height}), got shape {depth.shape}")
+        if not np.issubdtype(depth.dtype, np.floating):
+            raise InputError(f"depth must be float metres (0 invalid), got {depth.dtype}: a raw sensor image counts "
+                             "in its depth scale's units; divide by it (1000 for millimetres)")
         # NaN, negative and -inf -> 0 in one pass (fmax ignores NaN), +inf -> 0 where there is any:
         # several times faster than nan_to_num and a masked assignment (BENCHMARKS.md, "Code choices")
         depth = np.fmax(depth.astype(np.float32, copy=False), np.float32(0.0))
         inf = np.isinf(depth)
         if inf.any():
             depth[inf] = 0.0
+        sample = depth[::16, ::16]
+        sample = sample[sample > 0]
+        if sample.size and float(np.median(sample)) > MAX_MEDIAN_DEPTH_M:
+            raise InputError(f"depth's median is {float(np.median(sample)):.0f}: that is millimetres or raw sensor "
+                             "units, not metres; divide by the depth scale (1000 for millimetres)")
         W, H = self.intrinsics.width, self.intrinsics.height
         if (intr.width, intr.height) != (W, H):
             depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from .core.errors import InputError, RelocError
 from .core.geometry import tum_line
 from .core.jsonfile import read_json
 from .core.progress import progress
+from .core.stop import StopFlag
 from .eval.metrics import evaluate
 from .io.frames import open_frames
 from .localizer import Localizer
@@ -48,10 +50,16 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
     (``LocalizerConfig.updated``: ``pose`` may be a preset name, ``refine`` changes its refinement).
     ``map_path``: a map folder, or a frame directory with poses built into a cached map
     (``mapping.cache.resolve_map``, in ``cache_dir``). A rerun into the same ``out_dir`` skips the
-    frames already there."""
+    frames already there and retries those whose record is an error (a frame that could not be
+    read or was refused), not those "not localized". ``out_dir`` is created only once the queries,
+    the map and the models are known good, and is locked while the run writes it. Ctrl-C stops
+    after the current frame (``summary["stopped"]``); a second one aborts."""
     config = localizer_config(config, **changes)
+    if limit is not None and int(limit) < 1:
+        raise InputError(f"limit must be at least 1 (or None: every frame), got {limit}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder; choose another --out")
     src = open_frames(queries, tum_camera=tum_camera)
     mpath = resolve_map(map_path, config.features, config.global_desc, Path(cache_dir or default_cache_dir()),
                         max_features=config.max_features or 2000, threads=config.threads, log=log,
@@ -65,6 +73,12 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
                 "precision": loc.precision, "engine": loc.engine, "alpha": config.alpha, "topk": int(config.topk),
                 "refine": config.pose.refine, "pose": config.pose_name,
                 "diversity": None if diversity is None else [float(x) for x in diversity]}
+    out.mkdir(parents=True, exist_ok=True)
+    with _RunLock(out), StopFlag() as stop:
+        return _run(loc, src, out, settings, load_ms, limit, viz_dir, stop, log, queries)
+
+
+def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, viz_dir, stop, log, queries) -> dict:
     run_json = out / "run.json"
     if run_json.is_file():
         old = read_json(run_json, InputError)
@@ -77,11 +91,14 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
     else:
         run_json.write_text(json.dumps(settings, indent=1) + "\n")
     res_path = out / "results.jsonl"
-    done = {r["name"]: r for r in _read_results(res_path)}
+    earlier = _read_results(res_path)
+    done = {r["name"]: r for r in earlier if r.get("status") != "error"}     # errors are tried again
+    retried = len({r["name"] for r in earlier} - set(done))
     frames = list(src)[:limit] if limit else list(src)
     todo = [f for f in frames if f.name not in done]
-    if done:
-        log(f"resuming: {len(frames) - len(todo)} of {len(frames)} frames already in {res_path}")
+    if done or retried:
+        log(f"resuming: {len(frames) - len(todo)} of {len(frames)} frames already in {res_path}"
+            + (f"; {retried} that errored are tried again" if retried else ""))
     # Rewrite the file without a possibly torn last line before appending.
     with open(res_path, "w") as f:
         for r in done.values():
@@ -92,6 +109,8 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
         viz = Path(viz_dir)
     with open(res_path, "a") as f:
         for fr in progress(todo, desc="localize", total=len(todo)):
+            if stop():
+                break
             rec = {"name": fr.name, "index": fr.index, "timestamp": fr.timestamp}
             try:
                 r = loc.localize_frame(fr)
@@ -112,7 +131,9 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
                 f.write(tum_line(r["timestamp"], np.asarray(r["pose"])) + "\n")
     summary = dict(settings)
     summary.update({"frames": len(results), "localized": sum(bool(r.get("ok")) for r in results),
-                    "errors": sum(r.get("status") == "error" for r in results), "map_load_ms": round(load_ms, 1)})
+                    "errors": sum(r.get("status") == "error" for r in results), "map_load_ms": round(load_ms, 1),
+                    "stopped": bool(stop()), "first_error": next((r.get("reason", "") for r in results
+                                                                  if r.get("status") == "error"), None)})
     stages = sorted({k for r in results for k in r.get("timings_ms", {})})
     summary["timings_ms"] = {k: {"median": round(float(np.median(v)), 2), "mean": round(float(np.mean(v)), 2)}
                              for k in stages
@@ -159,3 +180,37 @@ def _viz_matches(loc: Localizer, color, depth, intr, r, path, match_image, write
     img = match_image(color, small, fq.keypoints[m[:, 0]] if len(m) else np.zeros((0, 2)),
                       fk.keypoints[m[:, 1]] * s if len(m) else np.zeros((0, 2)), inlier=good, title=title)
     write_png(path, img)
+
+
+class _RunLock:
+    """An exclusive lock on a run folder (``.lock``, holding the writer's pid) while a run writes it:
+    a second run on the same folder is refused with the holder's pid instead of computing every
+    frame again beside it. The lock goes with the process (flock), so a killed run leaves none."""
+
+    def __init__(self, out: Path):
+        self.path = Path(out) / ".lock"
+        self._f = None
+
+    def __enter__(self):
+        import fcntl
+        f = open(self.path, "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            f.close()
+            raise InputError(f"{self.path.parent}: another run (pid {holder}) is writing here; wait for it "
+                             "or choose another --out") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        self._f = f
+        return self
+
+    def __exit__(self, *exc):
+        if self._f is not None:
+            self.path.unlink(missing_ok=True)
+            self._f.close()
+            self._f = None

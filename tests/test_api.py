@@ -6,9 +6,8 @@ import sys
 
 import numpy as np
 import pytest
-from tolerances import SUCCESS_DEG, SUCCESS_M
-
 import rgbd_reloc.runtime as rt
+from tolerances import SUCCESS_DEG, SUCCESS_M
 
 API = ["DeviceError", "FrameError", "FrameWriter", "InputError", "Intrinsics", "LocalizationResult", "Localizer",
        "LocalizerConfig", "MapError", "MismatchError", "ModelError", "PoseConfig", "RelocError", "build_map",

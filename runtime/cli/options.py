@@ -27,7 +27,7 @@ def _parent() -> argparse.ArgumentParser:
 def threads_options() -> argparse.ArgumentParser:
     """--threads: inference threads."""
     p = _parent()
-    p.add_argument("--threads", type=_positive_int, default=None,
+    p.add_argument("--threads", type=positive_int, default=None,
                    help="inference threads (default: all usable cores)")
     return p
 
@@ -57,7 +57,7 @@ def localizer_options() -> argparse.ArgumentParser:
                         "them per CPU)")
     p.add_argument("--alpha", type=_alpha, default=0.5,
                    help="Net-AF weight of RGB in [0, 1], or 'auto' (the map's calibration; default 0.5)")
-    p.add_argument("--topk", type=_positive_int, default=5, help="keyframes retrieved per query (default 5)")
+    p.add_argument("--topk", type=positive_int, default=5, help="keyframes retrieved per query (default 5)")
     p.add_argument("--diversity", type=_diversity, default=DIVERSITY, metavar="METRES,DEGREES|none",
                    help="pass over retrieved keyframes this close to a better-ranked one, the metres scaled "
                         f"with the map's depth (default {','.join(f'{x:g}' for x in DIVERSITY)}; none: plain top-k)")
@@ -131,7 +131,7 @@ def _alpha(text: str):
 
 
 @_argtype
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
     v = int(text)
     if v < 1:
         raise ValueError(f"must be at least 1, got {v}")

@@ -20,7 +20,15 @@ from pathlib import Path
 from ..eval.metrics import format_table
 from ..mapping.cache import default_cache_dir, resolve_map
 from ..runner import run_queries
-from .options import cache_options, config_from_args, localizer_options, models_options, run_cli, tum_options
+from .options import (
+    cache_options,
+    config_from_args,
+    localizer_options,
+    models_options,
+    positive_int,
+    run_cli,
+    tum_options,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--map", help="map folder, or a frame directory with poses to build (and cache) a map from")
     ap.add_argument("--out", type=Path, default=None,
                     help="output folder (default: reloc-run-<queries folder name>; --demo: a temporary folder)")
-    ap.add_argument("--limit", type=int, default=None, help="only the first N query frames")
+    ap.add_argument("--limit", type=positive_int, default=None, help="only the first N query frames")
     ap.add_argument("--viz", type=Path, default=None, help="write match pictures and trajectory.png here")
     ap.add_argument("--demo", action="store_true", help="run the embedded demo scene (no other input needed)")
     ap.add_argument("--live", action="store_true", help="localize an OAK camera's frames live (needs depthai)")
@@ -63,7 +71,12 @@ def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         from ..io.demo import demo_dir
         root = Path(demo_dir())
         queries, map_arg = root / "query", root / "map"
-        out = a.out or Path(tempfile.mkdtemp(prefix="reloc-demo-"))
+        if a.out is None:           # nothing left behind: the table is the result (--out keeps the files)
+            with tempfile.TemporaryDirectory(prefix="reloc-demo-") as tmp:
+                return _report(run_queries(queries, map_arg, Path(tmp) / "run", config, viz_dir=a.viz,
+                                           limit=a.limit, cache_dir=a.cache_dir, log=log),
+                               queries, "a temporary folder, removed (--out DIR keeps the files)")
+        out = a.out
     else:
         if not a.queries or not a.map:
             ap.error("give QUERIES and --map (or --demo, or --live --map)")
@@ -71,7 +84,17 @@ def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         out = a.out or Path(f"reloc-run-{Path(queries).resolve().name}")
     s = run_queries(queries, map_arg, out, config, viz_dir=a.viz, limit=a.limit, cache_dir=a.cache_dir,
                     tum_camera=a.tum_camera, log=log)
-    print(f"{s['localized']} of {s['frames']} frames localized; results in {out}")
+    return _report(s, queries, str(out))
+
+
+def _report(s: dict, queries, where: str) -> int:
+    """Print a run's summary; exit status 2 when every frame errored (nothing was read)."""
+    print(f"{s['localized']} of {s['frames']} frames localized; results in {where}")
+    if s.get("errors"):
+        print(f"{s['errors']} frames errored (first: {s.get('first_error')}); a rerun tries them again",
+              file=sys.stderr)
+    if s.get("stopped"):
+        print("stopped before the end; the same command resumes", file=sys.stderr)
     t = s.get("timings_ms", {}).get("total")
     if t:
         print(f"time per frame: median {t['median']:.0f} ms, mean {t['mean']:.0f} ms")
@@ -79,6 +102,9 @@ def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         label = (f"{Path(queries).resolve().parent.name}/{Path(queries).name} {s['features']} {s['precision']} "
                  f"alpha={s['alpha']}")
         print(format_table([(label, s["metrics"])]))
+    if s["frames"] and s.get("errors") == s["frames"]:
+        print("reloc-run: error: every frame errored", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -82,5 +82,19 @@ class Intrinsics:
         missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in d]
         if missing:
             raise FrameError(f"{source}: missing {', '.join(missing)}")
-        return cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
-                   float(d["cx"]), float(d["cy"]))
+        vals = {}
+        for k in ("width", "height", "fx", "fy", "cx", "cy"):
+            try:
+                v = float(d[k])
+            except (TypeError, ValueError):
+                raise FrameError(f"{source}: {k} is {d[k]!r}, not a number") from None
+            if not np.isfinite(v):
+                raise FrameError(f"{source}: {k} is {d[k]!r}, not a finite number")
+            vals[k] = v
+        for k in ("width", "height"):
+            if vals[k] < 1 or vals[k] != int(vals[k]):
+                raise FrameError(f"{source}: {k} must be a positive whole number of pixels, got {d[k]!r}")
+        for k in ("fx", "fy"):
+            if vals[k] <= 0:
+                raise FrameError(f"{source}: {k} must be positive (pixels), got {d[k]!r}")
+        return cls(int(vals["width"]), int(vals["height"]), vals["fx"], vals["fy"], vals["cx"], vals["cy"])

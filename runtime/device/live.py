@@ -65,8 +65,9 @@ def run_live(map_path, config: LocalizerConfig | None = None, out_dir=None, reco
     camera configuration (default 640x480 at 15 fps), ``replay`` a frame directory to use instead of a
     camera, ``max_frames`` a frame budget (default: until Ctrl-C).
     """
+    from ..core.stop import StopFlag
     from ..io.frames import FrameWriter
-    from .recorder import StopFlag, check_out_dir, open_stream
+    from .recorder import check_out_dir, open_stream
     out = out or sys.stdout
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     conf = conf or OakConfig(queue_size=1)   # localizing is slower than the camera: always the newest frame

@@ -1,9 +1,7 @@
 """Recording an OAK camera (or a replayed frame directory) into a native frame directory."""
 from __future__ import annotations
 
-import signal
 import sys
-import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -12,34 +10,9 @@ import numpy as np
 
 from ..core.errors import DeviceError
 from ..core.progress import progress
+from ..core.stop import StopFlag
 from ..io.frames import FrameWriter
 from .oak import OakCamera, OakConfig, describe_device, dropped_between, import_depthai, replay_frames, require_device
-
-
-class StopFlag:
-    """Set by the first Ctrl-C (SIGINT); a second one raises KeyboardInterrupt as usual."""
-
-    def __init__(self):
-        self.set = False
-        self._old = None
-
-    def __call__(self) -> bool:
-        return self.set
-
-    def _handler(self, signum, frame):
-        if self.set:
-            raise KeyboardInterrupt
-        self.set = True
-        print("\nstopping after the current frame (Ctrl-C again to abort)", file=sys.stderr)
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handler)
-        return self
-
-    def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
 
 
 def _unix_minus_dai_clock(dai) -> float:

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from ..core.camera import SEVEN_SCENES_DEFAULT, TUM_CAMERAS, Intrinsics
-from ..core.errors import FrameError
+from ..core.errors import FrameError, InputError
 from ..core.geometry import interpolate_pose, nearest_rotation, read_tum_trajectory, tum_line
 from ..core.jsonfile import read_json
 
@@ -214,15 +214,44 @@ def _open_native(root: Path) -> FrameSource:
             idx, ts = int(row[0]), float(row[1])
         except ValueError:
             raise FrameError(f"{csv_path}:{n}: index and timestamp must be numbers, got {row[:2]}") from None
+        if not np.isfinite(ts):
+            raise FrameError(f"{csv_path}:{n}: timestamp {row[1].strip()!r} is not a finite number")
         depth = root / row[3].strip() if row[3].strip() else None
         frames.append(Frame(idx, ts, root / row[2].strip(), depth, intr, scale, name=f"{idx:06d}"))
+    seen: dict[int, int] = {}
+    for n, fr in enumerate(frames, 2):
+        if fr.index in seen:
+            raise FrameError(f"{csv_path}:{n}: index {fr.index} again (first on line {seen[fr.index]}); "
+                             "each frame needs its own index")
+        seen[fr.index] = n
     poses_path = root / "poses.txt"
     if poses_path.is_file():
         ts, Ts = _read_traj(poses_path)
-        by_time = {round(t, 4): T for t, T in zip(ts, Ts)}
-        for fr in frames:
-            fr.pose = by_time.get(round(fr.timestamp, 4))
+        for fr, j in zip(frames, _match_times(np.array([fr.timestamp for fr in frames]), ts)):
+            fr.pose = Ts[j] if j >= 0 else None
     return FrameSource(root, "native", frames, intr, scale)
+
+
+# poses.txt and frames.csv are matched by nearest timestamp within this: both are written with six
+# decimals (FrameWriter, attach_poses), so one frame's two texts parse to the same number; a
+# hand-written file with fewer decimals still matches, and frames are milliseconds apart.
+POSE_MATCH_S = 1e-4
+
+
+def _match_times(frame_ts: np.ndarray, pose_ts: np.ndarray) -> np.ndarray:
+    """For each frame timestamp, the index of the pose at the same time (within ``POSE_MATCH_S``), or -1.
+    One rule for every reader: no rounding, so no tie can fall two ways."""
+    out = np.full(len(frame_ts), -1, dtype=np.int64)
+    if len(pose_ts) == 0 or len(frame_ts) == 0:
+        return out
+    order = np.argsort(pose_ts, kind="stable")
+    sp = np.asarray(pose_ts, np.float64)[order]
+    pos = np.searchsorted(sp, frame_ts)
+    for i, (t, k) in enumerate(zip(frame_ts, pos)):
+        best = min((c for c in (k - 1, k) if 0 <= c < len(sp)), key=lambda c: abs(sp[c] - t))
+        if abs(sp[best] - t) <= POSE_MATCH_S:
+            out[i] = order[best]
+    return out
 
 
 def _read_traj(path: Path):
@@ -243,9 +272,12 @@ def _read_tum_list(path: Path) -> list[tuple[float, str]]:
             if len(parts) < 2:
                 raise FrameError(f"{path}:{n}: expected 'timestamp filename'")
             try:
-                out.append((float(parts[0]), parts[1]))
+                t = float(parts[0])
             except ValueError:
                 raise FrameError(f"{path}:{n}: timestamp {parts[0]!r} is not a number") from None
+            if not np.isfinite(t):
+                raise FrameError(f"{path}:{n}: timestamp {parts[0]!r} is not a finite number")
+            out.append((t, parts[1]))
     return out
 
 
@@ -360,7 +392,8 @@ class FrameWriter:
             self.count = max((f.index for f in src), default=-1) + 1
         else:
             if csv_path.exists() and any(self.root.iterdir()) and len(csv_path.read_text().splitlines()) > 1:
-                raise FileExistsError(f"{self.root}: already holds frames (use append or another folder)")
+                raise FileExistsError(f"{self.root}: already holds frames; choose an empty folder "
+                                      "(FrameWriter(..., append=True) continues one)")
             meta = {"format": NATIVE_FORMAT, "depth_scale": self._scale_json()}
             meta.update(extra_meta or {})
             (self.root / "meta.json").write_text(json.dumps(meta) + "\n")
@@ -384,6 +417,8 @@ class FrameWriter:
         """
         i = self.count
         t = float(i) / 30.0 if timestamp is None else float(timestamp)
+        if not np.isfinite(t):
+            raise InputError(f"{self.root}: frame {i}: timestamp {timestamp!r} is not a finite number")
         if isinstance(color, (str, Path)):
             crel = f"color/{i:06d}{Path(color).suffix.lower()}"
             shutil.copyfile(color, self.root / crel)

@@ -42,7 +42,7 @@ import numpy as np
 
 from ..core.camera import Intrinsics
 from ..core.choices import PRECISIONS
-from ..core.errors import MapError, MismatchError
+from ..core.errors import FrameError, MapError, MismatchError
 from ..core.jsonfile import read_json
 from ..features.base import Features
 
@@ -221,6 +221,22 @@ def load_map(path, mmap: bool = True) -> RelocMap:
     """Open a map folder (arrays memory-mapped unless ``mmap=False``), checking its consistency."""
     path = Path(path)
     header = read_header(path)
+    hp = path / "header.json"
+    for key, sub in (("features", ("backend", "dim", "max_features")), ("global", ("type", "rgb", "depth")),
+                     ("intrinsics", ()), ("depth_small", ("width", "height", "intrinsics"))):
+        if not isinstance(header.get(key), dict):
+            raise MapError(f"{hp}: no {key!r} section; this is not a map reloc-map build wrote")
+        missing = [k for k in sub if k not in header[key]]
+        if missing:
+            raise MapError(f"{hp}: {key!r} lacks {', '.join(missing)}")
+    for key in (("intrinsics",), ("depth_small", "intrinsics")):
+        d = header
+        for k in key:
+            d = d[k]
+        try:
+            Intrinsics.from_dict(d, f"{hp} ({'.'.join(key)})")
+        except FrameError as e:
+            raise MapError(str(e)) from None
     arr = {}
     for name in ARRAYS:
         f = path / f"{name}.npy"
@@ -253,9 +269,33 @@ def load_map(path, mmap: bool = True) -> RelocMap:
          f"shape {arr['depth_small'].shape}, expected {(K, ds['height'], ds['width'])}")
     need(arr["color_small"].shape[:3] == (K, ds["height"], ds["width"]), "color_small",
          f"shape {arr['color_small'].shape}, expected {(K, ds['height'], ds['width'], 3)}")
+    for name, kinds in DTYPES.items():
+        need(arr[name].dtype.kind in kinds and (name not in ITEMSIZE or arr[name].dtype.itemsize in ITEMSIZE[name]),
+             name, f"dtype {arr[name].dtype} is not one this runtime reads ({_dtype_rule(name)})")
     need(bool(np.all(np.diff(arr["kp_offsets"]) >= 0)) and int(arr["kp_offsets"][0]) == 0, "kp_offsets",
          "offsets must start at 0 and never decrease")
+    # read whole for retrieval anyway; the per-keypoint arrays stay unread until a keyframe is used
+    for name in ("T_wc", "timestamps", "global_rgb", "global_depth"):
+        need(bool(np.isfinite(arr[name]).all()), name, "holds NaN or infinite values")
     return RelocMap(path=path, header=header, **arr)
+
+
+# What each array's dtype may be (numpy kind letters and, where it matters, item sizes): a map
+# written with other dtypes (float64 points, int8 descriptors, float offsets) is refused, not
+# silently read into other results.
+DTYPES = {"names": "U", "timestamps": "f", "T_wc": "f", "global_rgb": "f", "global_depth": "f", "kp_offsets": "iu",
+          "keypoints": "f", "descriptors": "fu", "scores": "f", "points_w": "f", "valid": "b", "depth_small": "u",
+          "color_small": "u"}
+ITEMSIZE = {"T_wc": (8,), "timestamps": (8,), "global_rgb": (4,), "global_depth": (4,), "kp_offsets": (8,),
+            "keypoints": (4,), "descriptors": (1, 2), "scores": (4,), "points_w": (4,), "depth_small": (2,),
+            "color_small": (1,)}
+
+
+def _dtype_rule(name: str) -> str:
+    kinds = {"U": "unicode", "f": "float", "i": "int", "u": "uint", "b": "bool"}
+    sizes = ITEMSIZE.get(name)
+    return " or ".join(f"{kinds[k]}{'' if sizes is None else '/'.join(str(8 * b) for b in sizes)}"
+                       for k in DTYPES[name])
 
 
 def check_compatible(header: dict, map_path, features: dict | None, global_rgb: dict | None,

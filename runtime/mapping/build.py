@@ -49,7 +49,8 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
                          "(poses.txt in a native folder, groundtruth.txt for TUM, frame-*.pose.txt for 7-Scenes)")
     if unposed and not skip_unposed:
         raise FrameError(f"{src.root}: {len(unposed)} of {len(src)} frames have no pose (first: {unposed[0].name}); "
-                         "give poses for every frame or pass --skip-unposed")
+                         "give poses for every frame, or build the map from the posed ones with "
+                         "reloc-map build --skip-unposed (build_map(..., skip_unposed=True))")
     posed = [f for f in src if f.pose is not None]
     motion = keyframe_motion or (None, None)
     keep = select_keyframes([f.pose for f in posed], motion[0], motion[1])

@@ -28,9 +28,9 @@ except ImportError as e:  # pragma: no cover - depends on the environment
 
 from rgbd_reloc.runtime.core.camera import Intrinsics
 from rgbd_reloc.runtime.core.geometry import rotation_error_deg, translation_error
-from tolerances import SUCCESS_DEG, SUCCESS_M
 from rgbd_reloc.runtime.device import oak
 from rgbd_reloc.runtime.io.frames import FrameWriter, open_frames
+from tolerances import SUCCESS_DEG, SUCCESS_M
 
 BIN = Path(sys.executable).parent
 T = dai.ImgFrame.Type
