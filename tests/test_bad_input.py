@@ -192,6 +192,7 @@ def test_a_damaged_map_is_refused_by_name(tmp_path, damage, match):
     from rgbd_reloc.runtime import MapError, build_map, load_map
     m = build_map(demo_dir() / "map", tmp_path / "m", features="sift", global_desc="thumbnail", calibrate=False)
     h = json.loads((m / "header.json").read_text())
+    h.pop("checksums")               # the loader's own checks, as for a map from before the checksums
     damage(h, m)
     (m / "header.json").write_text(json.dumps(h))
     with pytest.raises(MapError, match=match):
@@ -224,3 +225,40 @@ def test_ctrl_c_stops_after_the_current_frame_and_the_rerun_resumes(demo, tmp_pa
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and f"resuming: {n} of 16" in r.stderr
     assert res.read_text().count("\n") == 16
+
+
+def test_checksums_catch_a_changed_array(tmp_path, capsys):
+    from rgbd_reloc.runtime import MapError, build_map, load_map
+    from rgbd_reloc.runtime.cli.map import main as map_main
+    m = build_map(demo_dir() / "map", tmp_path / "m", features="sift", global_desc="thumbnail", calibrate=False)
+    h = json.loads((m / "header.json").read_text())
+    assert h["checksums"]["algorithm"] == "sha256" and len(h["checksums"]["arrays"]) == 13
+    assert map_main(["verify", str(m)]) == 0 and "13 arrays match" in capsys.readouterr().out
+    shutil.copy2(m / "global_rgb.npy", tmp_path / "kept.npy")
+    g = np.load(m / "global_rgb.npy")
+    g[0, 0] += 0.5                                            # same shape, dtype, finite: only the sum tells
+    np.save(m / "global_rgb.npy", g)
+    with pytest.raises(MapError, match="global_rgb.npy: its sha256 differs"):
+        load_map(m)
+    shutil.copy2(tmp_path / "kept.npy", m / "global_rgb.npy")
+    pts = np.load(m / "points_w.npy")
+    pts[0] += 1.0
+    np.save(m / "points_w.npy", pts)                          # a per-keypoint array: verify finds it
+    load_map(m)
+    assert map_main(["verify", str(m)]) == 2
+    assert "points_w.npy: its sha256 differs" in capsys.readouterr().err
+
+
+def test_select_splits_a_sequence_without_copying(tmp_path, capsys):
+    from rgbd_reloc.runtime.cli.frames import main as frames_main
+    src = demo_dir() / "query"
+    assert frames_main(["select", str(src), str(tmp_path / "even"), "--every", "2", "--range", "2:12"]) == 0
+    assert "5 frames (5 posed)" in capsys.readouterr().out
+    out, full = open_frames(tmp_path / "even"), open_frames(src)
+    assert not (tmp_path / "even" / "color").exists()                  # referenced, not copied
+    for f, g in zip(out, [full[i] for i in range(2, 12, 2)]):
+        assert np.array_equal(f.color(), g.color()) and np.array_equal(f.depth(), g.depth())
+        assert np.allclose(f.pose, g.pose, atol=1e-9) and f.timestamp == pytest.approx(g.timestamp, abs=1e-6)
+    assert frames_main(["select", str(src), str(tmp_path / "x"), "--range", "99:"]) == 2
+    assert "no frame in 99:" in capsys.readouterr().err
+    assert frames_main(["select", str(src), str(tmp_path / "even")]) == 2          # not over another folder

@@ -3,6 +3,9 @@
   reloc-frames info DIR              frames, resolution, intrinsics, valid depth, pose coverage
   reloc-frames convert SRC DST       any readable layout (native, TUM RGB-D, 7-Scenes) to native
   reloc-frames illuminate SRC DST    illumination-modified copy (seed recipe, or --preset dark)
+  reloc-frames select SRC DST --every N --range A:B
+                                     a native folder listing some of SRC's frames (images referenced, not
+                                     copied): to split one sequence into a map and queries
 """
 from __future__ import annotations
 
@@ -11,9 +14,10 @@ import sys
 
 import numpy as np
 
+from ..core.errors import InputError
 from ..core.progress import progress
 from ..io.frames import convert, open_frames
-from .options import run_cli
+from .options import positive_int, run_cli
 
 
 def cmd_info(a) -> int:
@@ -52,6 +56,20 @@ def cmd_illuminate(a) -> int:
     return 0
 
 
+def cmd_select(a) -> int:
+    from ..io.frames import select
+    start, _, stop = a.range.partition(":")
+    try:
+        start_i = int(start) if start else 0
+        stop_i = int(stop) if stop else None
+    except ValueError:
+        raise InputError(f"--range must be A:B (frame positions, either may be left out), got {a.range!r}") from None
+    out = select(a.src, a.dst, every=a.every, start=start_i, stop=stop_i, tum_camera=a.tum_camera)
+    posed = sum(f.pose is not None for f in out)
+    print(f"wrote {out.root}: {len(out)} frames ({posed} posed), images referenced in {a.src}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="reloc-frames", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -68,6 +86,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dst")
     p.add_argument("--tum-camera", **tum)
     p.set_defaults(fn=cmd_convert)
+    p = sub.add_parser("select", help="a native folder listing some frames of another (images referenced)")
+    p.add_argument("src")
+    p.add_argument("dst")
+    p.add_argument("--every", type=positive_int, default=1, help="every N-th frame (default 1)")
+    p.add_argument("--range", default=":", metavar="A:B", help="frame positions A to B-1 (default all)")
+    p.add_argument("--tum-camera", **tum)
+    p.set_defaults(fn=cmd_select)
     p = sub.add_parser("illuminate", help="illumination-modified copy: colour changed, depth and poses untouched")
     p.add_argument("src")
     p.add_argument("dst")

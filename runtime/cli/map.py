@@ -4,6 +4,7 @@
                                    [--keyframe-motion METRES,DEGREES] [--max-features N]
                                    [--precision fp32|fp16|int8]
   reloc-map calibrate MAP [--frames FRAMES]     the pose reference and gate of a map built before them
+  reloc-map verify MAP                          every array against the sha256 in its header
   reloc-map info MAP
 
 FRAMES is any readable frame directory (native, TUM RGB-D, 7-Scenes) whose frames carry
@@ -25,7 +26,7 @@ from ..core.errors import FrameError
 from ..core.progress import progress
 from ..features.factory import default_features, default_global
 from ..io.frames import open_frames
-from ..map.format import load_map, write_header
+from ..map.format import load_map, read_header, verify_checksums, write_header
 from ..mapping.build import build_map
 from .options import models_options, run_cli, tum_options
 
@@ -133,6 +134,19 @@ def cmd_calibrate(a) -> int:
     return 0
 
 
+def cmd_verify(a) -> int:
+    """Every array's checksum against the header's, then the loader's checks."""
+    h = read_header(a.map)
+    n = verify_checksums(a.map, h)
+    m = load_map(a.map)
+    if n == 0:
+        print(f"{a.map}: no checksums in its header (built before they were recorded): shapes, dtypes and "
+              f"finite values checked, {len(m)} keyframes; rebuild it to record them")
+        return 1
+    print(f"{a.map}: {n} arrays match their sha256; shapes, dtypes and finite values checked, {len(m)} keyframes")
+    return 0
+
+
 def cmd_info(a) -> int:
     print(describe(load_map(a.map)))
     return 0
@@ -161,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", default=None, help="the frames it was built from (default: the header's source path)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(fn=cmd_calibrate)
+    p = sub.add_parser("verify", help="check every array of a map against the checksums in its header")
+    p.add_argument("map", type=Path)
+    p.set_defaults(fn=cmd_verify)
     p = sub.add_parser("info", help="describe a map folder")
     p.add_argument("map", type=Path)
     p.set_defaults(fn=cmd_info)

@@ -477,3 +477,40 @@ def convert(src, dst, tum_camera: str | None = None, progress=None) -> FrameSour
             else:
                 w.add(fr.color_path, fr.depth_path, fr.timestamp, fr.pose)
     return open_frames(dst)
+
+
+def select(src, dst, every: int = 1, start: int = 0, stop: int | None = None,
+           tum_camera: str | None = None) -> FrameSource:
+    """A native frame directory ``dst`` listing every ``every``-th frame of ``src[start:stop]``: its
+    ``frames.csv`` holds the absolute paths of the source's image files (nothing is copied) and
+    ``poses.txt`` their poses, so one sequence can be split into a map and queries. A ``frames.csv``
+    path may point outside its folder; an absolute one is read as it is. A 7-Scenes source (whose
+    depth PNGs also mark 65535 invalid, which a native folder does not) is refused: convert it first."""
+    source = open_frames(src, tum_camera=tum_camera)
+    if int(every) < 1:
+        raise InputError(f"every must be at least 1, got {every}")
+    picked = list(source)[slice(int(start), None if stop is None else int(stop), int(every))]
+    if not picked:
+        raise InputError(f"{source.root}: no frame in {start}:{'' if stop is None else stop} every {every} "
+                         f"(the source has {len(source)})")
+    if any(f.invalid_values != (0,) for f in picked):
+        raise InputError(f"{source.root}: its depth images mark other values than 0 invalid ({source.layout}); "
+                         "reloc-frames convert it to a native folder first, then select from that")
+    dst = Path(dst)
+    if (dst / "frames.csv").exists():
+        raise FileExistsError(f"{dst}: already holds frames; choose an empty folder")
+    dst.mkdir(parents=True, exist_ok=True)
+    meta = {"format": NATIVE_FORMAT, "depth_scale": source.depth_scale,
+            "selected_from": {"source": str(source.root.resolve()), "start": int(start),
+                              "stop": None if stop is None else int(stop), "every": int(every)}}
+    (dst / "meta.json").write_text(json.dumps(meta) + "\n")
+    (dst / "intrinsics.json").write_text(json.dumps(source.intrinsics.to_dict()) + "\n")
+    with open(dst / "frames.csv", "w", newline="") as f, open(dst / "poses.txt", "w") as p:
+        rows = csv.writer(f, lineterminator="\n")        # quotes a path that holds a comma
+        rows.writerow(["index", "timestamp", "color", "depth"])
+        for i, fr in enumerate(picked):
+            depth = "" if fr.depth_path is None else str(Path(fr.depth_path).resolve())
+            rows.writerow([i, f"{fr.timestamp:.6f}", str(Path(fr.color_path).resolve()), depth])
+            if fr.pose is not None:
+                p.write(tum_line(fr.timestamp, fr.pose) + "\n")
+    return open_frames(dst)

@@ -30,6 +30,7 @@ built with (models/<stem>.<precision>.onnx); the sha256 of each model is in the 
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import mmap
 import os
@@ -194,6 +195,9 @@ def save_map(path, header: dict, arrays: dict) -> Path:
     tmp.mkdir(parents=True)
     for name in ARRAYS:
         np.save(tmp / f"{name}.npy", np.asarray(arrays[name]), allow_pickle=False)
+    header = dict(header)
+    header["checksums"] = {"algorithm": "sha256",
+                           "arrays": {name: _file_sha256(tmp / f"{name}.npy") for name in ARRAYS}}
     (tmp / "header.json").write_text(json.dumps(header, indent=1) + "\n")
     if path.exists():
         if not (path / "header.json").is_file():
@@ -202,6 +206,37 @@ def save_map(path, header: dict, arrays: dict) -> Path:
         shutil.rmtree(path)
     os.replace(tmp, path)
     return path
+
+
+# Arrays whose checksum every load verifies: the ones retrieval reads whole anyway (small); the
+# per-keypoint arrays are verified by ``reloc-map verify`` (``load_map(verify=True)``), so that a
+# large map opens without reading every byte.
+CHECKED_ON_LOAD = ("names", "timestamps", "T_wc", "kp_offsets", "global_rgb", "global_depth")
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def verify_checksums(path, header: dict, names=ARRAYS) -> int:
+    """Compare the arrays' files with the header's sha256; returns how many were checked (0 for a
+    map written before checksums). A difference raises ``MapError`` naming the file."""
+    sums = (header.get("checksums") or {}).get("arrays") or {}
+    n = 0
+    for name in names:
+        want = sums.get(name)
+        if want is None:
+            continue
+        f = Path(path) / f"{name}.npy"
+        if f.is_file() and _file_sha256(f) != want:
+            raise MapError(f"{f}: its sha256 differs from the header's: the file changed after the map was built "
+                           "(rebuild the map)")
+        n += 1
+    return n
 
 
 def read_header(path) -> dict:
@@ -217,10 +252,14 @@ def read_header(path) -> dict:
     return header
 
 
-def load_map(path, mmap: bool = True) -> RelocMap:
-    """Open a map folder (arrays memory-mapped unless ``mmap=False``), checking its consistency."""
+def load_map(path, mmap: bool = True, verify: bool = False) -> RelocMap:
+    """Open a map folder (arrays memory-mapped unless ``mmap=False``), checking its consistency:
+    the header's sections, every array's shape and dtype, finite poses and global descriptors, and
+    the checksums of the arrays read whole for retrieval (``CHECKED_ON_LOAD``; every array with
+    ``verify=True``, as ``reloc-map verify`` does). Maps from before the checksums open unchecked."""
     path = Path(path)
     header = read_header(path)
+    verify_checksums(path, header, ARRAYS if verify else CHECKED_ON_LOAD)
     hp = path / "header.json"
     for key, sub in (("features", ("backend", "dim", "max_features")), ("global", ("type", "rgb", "depth")),
                      ("intrinsics", ()), ("depth_small", ("width", "height", "intrinsics"))):

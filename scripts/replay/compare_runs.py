@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 SKIP = {"timings_ms"}               # wall-clock: differs run to run
-HEADER_SKIP = {"build_seconds", "created_unix"}      # wall-clock
+HEADER_SKIP = {"build_seconds", "created_unix", "checksums"}   # wall-clock; sums of the arrays compared below
 
 
 def _records(path: Path) -> dict[str, dict]:
