@@ -112,7 +112,7 @@ class Localizer:
         self.extractor = extractor
         self.global_rgb, self.global_depth = global_rgb, global_depth
         self.topk = int(config.topk)
-        self.calibration = rmap.header.get("fusion", {}).get("auto")
+        self.calibration = (rmap.header.get("fusion") or {}).get("auto")
         if config.alpha == "auto" and not self.calibration:
             raise MismatchError(f"{rmap.path}: alpha 'auto' needs the map's calibration, and this map has none "
                                 "(rebuild it without --no-calibrate)")

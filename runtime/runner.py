@@ -26,18 +26,22 @@ def _read_results(path: Path) -> list[dict]:
     out = []
     if not path.is_file():
         return out
-    with open(path) as f:
+    with open(path, errors="replace") as f:
         for n, line in enumerate(f, 1):
             s = line.strip()
             if not s:
                 continue
             try:
-                out.append(json.loads(s))
-            except json.JSONDecodeError:
+                rec = json.loads(s)
+            except (json.JSONDecodeError, UnicodeDecodeError):
                 # An interrupted run may leave a partial last line; anything else is damage.
-                if n == sum(1 for _ in open(path)):
+                if n == sum(1 for _ in open(path, errors="replace")):
                     break
                 raise RelocError(f"{path}:{n}: not a JSON line; move the file away to start over") from None
+            if not isinstance(rec, dict) or not isinstance(rec.get("name"), str):
+                raise RelocError(f"{path}:{n}: not a frame's record (an object with its name); move the file "
+                                 "away to start over")
+            out.append(rec)
     return out
 
 

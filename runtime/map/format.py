@@ -42,7 +42,7 @@ import cv2
 import numpy as np
 
 from ..core.camera import Intrinsics
-from ..core.choices import PRECISIONS
+from ..core.choices import GLOBAL_KINDS, LOCAL_FEATURES, PRECISIONS
 from ..core.errors import FrameError, MapError, MismatchError
 from ..core.jsonfile import read_json
 from ..features.base import Features
@@ -239,6 +239,83 @@ def verify_checksums(path, header: dict, names=ARRAYS) -> int:
     return n
 
 
+def _is_dim(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v > 0
+
+
+def _is_str(v) -> bool:
+    return isinstance(v, str) and bool(v)
+
+
+def _is_opt_dict(v) -> bool:
+    return v is None or isinstance(v, dict)
+
+
+# What the runtime reads of a header, each with the rule its value must meet (a path of keys, the
+# test, what the test asks for): a header that fails one is refused naming the field, instead of a
+# KeyError or AttributeError somewhere later.
+HEADER_RULES = (
+    (("features",), lambda v: isinstance(v, dict), "a section"),
+    (("features", "backend"), lambda v: v in LOCAL_FEATURES, f"one of {', '.join(LOCAL_FEATURES)}"),
+    (("features", "name"), _is_str, "a name"),
+    (("features", "dim"), _is_dim, "a positive whole number"),
+    (("features", "max_features"), _is_dim, "a positive whole number"),
+    (("global",), lambda v: isinstance(v, dict), "a section"),
+    (("global", "type"), lambda v: v in GLOBAL_KINDS, f"one of {', '.join(GLOBAL_KINDS)}"),
+    (("global", "rgb"), lambda v: isinstance(v, dict), "a section"),
+    (("global", "rgb", "name"), _is_str, "a name"),
+    (("global", "rgb", "dim"), _is_dim, "a positive whole number"),
+    (("global", "depth"), lambda v: isinstance(v, dict), "a section"),
+    (("global", "depth", "name"), _is_str, "a name"),
+    (("global", "depth", "dim"), _is_dim, "a positive whole number"),
+    (("intrinsics",), lambda v: isinstance(v, dict), "a section"),
+    (("depth_small",), lambda v: isinstance(v, dict), "a section"),
+    (("depth_small", "width"), _is_dim, "a positive whole number"),
+    (("depth_small", "height"), _is_dim, "a positive whole number"),
+    (("depth_small", "intrinsics"), lambda v: isinstance(v, dict), "a section"),
+)
+OPTIONAL_RULES = (
+    (("keyframes",), lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a whole number"),
+    (("precision",), lambda v: v in PRECISIONS, f"one of {', '.join(PRECISIONS)}"),
+    (("fusion",), _is_opt_dict, "a section"),
+    (("fusion", "auto"), _is_opt_dict, "a section or null"),
+    (("scene",), _is_opt_dict, "a section"),
+    (("scene", "median_depth"), lambda v: v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                        and np.isfinite(v) and v > 0), "a positive number or null"),
+    (("pose_reference",), _is_opt_dict, "a section"),
+    (("pose_gate",), _is_opt_dict, "a section"),
+    (("checksums",), _is_opt_dict, "a section"),
+    (("checksums", "arrays"), lambda v: isinstance(v, dict) and all(isinstance(x, str) for x in v.values()),
+     "file name -> sha256"),
+)
+
+
+def check_header(header: dict, hp) -> None:
+    """Refuse (``MapError``, naming the field) a header the runtime cannot read: ``HEADER_RULES``
+    must hold, ``OPTIONAL_RULES`` where the field is present, and both intrinsics must be sound."""
+    def lookup(keys):
+        d = header
+        for k in keys:
+            if not isinstance(d, dict) or k not in d:
+                return False, None
+            d = d[k]
+        return True, d
+    for rules, required in ((HEADER_RULES, True), (OPTIONAL_RULES, False)):
+        for keys, ok, what in rules:
+            present, v = lookup(keys)
+            if not present:
+                if required:
+                    raise MapError(f"{hp}: no {'.'.join(keys)}; this is not a map reloc-map build wrote")
+                continue
+            if not ok(v):
+                raise MapError(f"{hp}: {'.'.join(keys)} is {v!r}, expected {what}")
+    for keys in (("intrinsics",), ("depth_small", "intrinsics")):
+        try:
+            Intrinsics.from_dict(lookup(keys)[1], f"{hp} ({'.'.join(keys)})")
+        except FrameError as e:
+            raise MapError(str(e)) from None
+
+
 def read_header(path) -> dict:
     path = Path(path)
     hp = path / "header.json"
@@ -259,23 +336,8 @@ def load_map(path, mmap: bool = True, verify: bool = False) -> RelocMap:
     ``verify=True``, as ``reloc-map verify`` does). Maps from before the checksums open unchecked."""
     path = Path(path)
     header = read_header(path)
+    check_header(header, path / "header.json")
     verify_checksums(path, header, ARRAYS if verify else CHECKED_ON_LOAD)
-    hp = path / "header.json"
-    for key, sub in (("features", ("backend", "dim", "max_features")), ("global", ("type", "rgb", "depth")),
-                     ("intrinsics", ()), ("depth_small", ("width", "height", "intrinsics"))):
-        if not isinstance(header.get(key), dict):
-            raise MapError(f"{hp}: no {key!r} section; this is not a map reloc-map build wrote")
-        missing = [k for k in sub if k not in header[key]]
-        if missing:
-            raise MapError(f"{hp}: {key!r} lacks {', '.join(missing)}")
-    for key in (("intrinsics",), ("depth_small", "intrinsics")):
-        d = header
-        for k in key:
-            d = d[k]
-        try:
-            Intrinsics.from_dict(d, f"{hp} ({'.'.join(key)})")
-        except FrameError as e:
-            raise MapError(str(e)) from None
     arr = {}
     for name in ARRAYS:
         f = path / f"{name}.npy"
