@@ -181,7 +181,7 @@ def test_depth_in_millimetres_or_raw_is_named(tmp_path):
 
 
 @pytest.mark.parametrize("damage, match", [
-    (lambda h, d: h.pop("features"), "no 'features' section"),
+    (lambda h, d: h.pop("features"), "no features; this is not a map"),
     (lambda h, d: h["intrinsics"].update(width=0), "width must be a positive whole number"),
     (lambda h, d: np.save(d / "points_w.npy", np.load(d / "points_w.npy").astype(np.float64)), "points_w.npy: dtype float64"),
     (lambda h, d: np.save(d / "descriptors.npy", np.load(d / "descriptors.npy").astype(np.int8)), "descriptors.npy: dtype int8"),

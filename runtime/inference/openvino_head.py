@@ -27,12 +27,14 @@ def split_f32_head(model):
     if conv is None:
         return None
     src = conv.input(0).get_source_output()
+    # the ops the convolution's input comes from, by their unique names: the Python wrappers are
+    # made afresh on each access, so their id() can repeat once one is freed and hide an op
     seen, todo, has_mvn = set(), [src.get_node()], False
-    while todo:                                   # the ops the convolution's input comes from
+    while todo:
         node = todo.pop()
-        if id(node) in seen:
+        if node.get_name() in seen:
             continue
-        seen.add(id(node))
+        seen.add(node.get_name())
         has_mvn |= node.get_type_name() == "MVN"
         todo.extend(i.get_source_output().get_node() for i in node.inputs())
     if not has_mvn or src.get_node().get_type_name() == "Parameter":
