@@ -23,9 +23,13 @@ RUN_FORMAT = "rgbd-reloc-run/1"
 
 
 def _read_results(path: Path) -> list[dict]:
-    out = []
+    return list(_iter_results(path))
+
+
+def _iter_results(path: Path):
+    """The records of a results.jsonl one by one (a torn last line is dropped, other damage refused)."""
     if not path.is_file():
-        return out
+        return
     with open(path, errors="replace") as f:
         for n, line in enumerate(f, 1):
             s = line.strip()
@@ -41,8 +45,7 @@ def _read_results(path: Path) -> list[dict]:
             if not isinstance(rec, dict) or not isinstance(rec.get("name"), str):
                 raise RelocError(f"{path}:{n}: not a frame's record (an object with its name); move the file "
                                  "away to start over")
-            out.append(rec)
-    return out
+            yield rec
 
 
 def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = None, *, viz_dir=None,
@@ -103,10 +106,12 @@ def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, 
     if done or retried:
         log(f"resuming: {len(frames) - len(todo)} of {len(frames)} frames already in {res_path}"
             + (f"; {retried} that errored are tried again" if retried else ""))
-    # Rewrite the file without a possibly torn last line before appending.
+    # Rewrite the file without a possibly torn last line (and without the errors) before appending.
     with open(res_path, "w") as f:
         for r in done.values():
             f.write(json.dumps(r) + "\n")
+    del earlier
+    done = set(done)                    # records stay on disk: memory does not grow with the run
     viz = None
     if viz_dir:
         from .eval.viz import match_image, write_png
@@ -127,8 +132,8 @@ def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, 
                 rec.update({"ok": False, "status": "error", "reason": str(e), "pose": None, "retrieved": []})
             f.write(json.dumps(rec) + "\n")
             f.flush()
-            done[fr.name] = rec
-    results = [done[f.name] for f in frames if f.name in done]
+            done.add(fr.name)
+    results, stage_times = _summary_records(res_path, [f.name for f in frames if f.name in done])
     with open(out / "poses.txt", "w") as f:
         for r in results:
             if r.get("ok"):
@@ -138,10 +143,8 @@ def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, 
                     "errors": sum(r.get("status") == "error" for r in results), "map_load_ms": round(load_ms, 1),
                     "stopped": bool(stop()), "first_error": next((r.get("reason", "") for r in results
                                                                   if r.get("status") == "error"), None)})
-    stages = sorted({k for r in results for k in r.get("timings_ms", {})})
     summary["timings_ms"] = {k: {"median": round(float(np.median(v)), 2), "mean": round(float(np.mean(v)), 2)}
-                             for k in stages
-                             for v in [[r["timings_ms"][k] for r in results if k in r.get("timings_ms", {})]]}
+                             for k, v in sorted(stage_times.items())}
     reasons = {}
     for r in results:
         if not r.get("ok"):
@@ -184,6 +187,26 @@ def _viz_matches(loc: Localizer, color, depth, intr, r, path, match_image, write
     img = match_image(color, small, fq.keypoints[m[:, 0]] if len(m) else np.zeros((0, 2)),
                       fk.keypoints[m[:, 1]] * s if len(m) else np.zeros((0, 2)), inlier=good, title=title)
     write_png(path, img)
+
+
+def _summary_records(path: Path, names: list[str]) -> tuple[list[dict], dict]:
+    """The records of ``names`` (in that order) as the summary needs them, read back from
+    results.jsonl: status, reason, pose, the first five retrieved keyframes; and every stage's
+    times, in frame order. The full records are not kept: a long run's memory stays flat."""
+    want = set(names)
+    slim, stage_times = {}, {}
+    for r in _iter_results(path):
+        if r["name"] not in want:
+            continue
+        slim[r["name"]] = {"name": r["name"], "timestamp": r.get("timestamp"), "ok": r.get("ok"),
+                           "status": r.get("status"), "reason": r.get("reason", ""),
+                           "pose": np.asarray(r["pose"], dtype=np.float64) if r.get("ok") else None,
+                           "retrieved": list(r.get("retrieved", []))[:5], "timings_ms": r.get("timings_ms", {})}
+    results = [slim[n] for n in names if n in slim]
+    for r in results:
+        for k, v in r.pop("timings_ms").items():
+            stage_times.setdefault(k, []).append(v)
+    return results, stage_times
 
 
 class _RunLock:
