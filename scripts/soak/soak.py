@@ -50,6 +50,7 @@ def main(argv=None) -> int:
     ap.add_argument("out", type=Path)
     ap.add_argument("--queries", type=int, default=10_000)
     ap.add_argument("--window", type=int, default=500)
+    ap.add_argument("--only", choices=["localizer", "run"], default=None, help="run one part only")
     a = ap.parse_args(argv)
     from rgbd_reloc.runtime import Localizer, open_frames
     from rgbd_reloc.runtime.io.demo import demo_dir
@@ -63,7 +64,17 @@ def main(argv=None) -> int:
     print(f"CPU: {model}, {os.cpu_count()} cores; map {mpath}")
     queries = open_frames(root / "query")
 
-    # part 1: one Localizer, localize_frame in a loop
+    parts = []
+    if a.only != "run":
+        parts.append(_localizer_part(Localizer, mpath, queries, a))
+    if a.only != "localizer":
+        parts.append(_run_part(mpath, queries, a))
+    (a.out / "soak.json").write_text(json.dumps(parts, indent=1) + "\n")
+    return 0
+
+
+def _localizer_part(Localizer, mpath, queries, a) -> dict:
+    """Part 1: one Localizer, localize_frame in a loop."""
     loc = Localizer.from_map(mpath, alpha="auto")
     rows, times = [], []
     for i in range(a.queries):
@@ -75,9 +86,11 @@ def main(argv=None) -> int:
                          "median_ms": round(float(np.median(times)), 2)})
             times = []
     loc.close()
-    parts = [report("Localizer", rows)]
+    return report("Localizer", rows)
 
-    # part 2: reloc-run's step over a folder listing the queries again and again
+
+def _run_part(mpath, queries, a) -> dict:
+    """Part 2: reloc-run in a child process over a folder listing the queries again and again."""
     qdir = a.out / "queries"
     qdir.mkdir(exist_ok=True)
     (qdir / "meta.json").write_text(json.dumps({"format": "rgbd-reloc-frames/1", "depth_scale": queries.depth_scale}))
@@ -109,9 +122,7 @@ def main(argv=None) -> int:
                          "median_ms": round((now - last_t) * 1e3 / (n - last_n), 2)})   # mean of the window
             last_n, last_t = n, now
     assert p.wait() == 0, "reloc-run failed"
-    parts.append(report("reloc-run (one process, sampled from outside; ms = window mean)", rows))
-    (a.out / "soak.json").write_text(json.dumps(parts, indent=1) + "\n")
-    return 0
+    return report("reloc-run (one process, sampled from outside; ms = window mean)", rows)
 
 
 if __name__ == "__main__":
