@@ -95,21 +95,21 @@ def _decoder():
     return _DECODER[0]
 
 
-def _read_color(path: Path) -> np.ndarray:
+def _read_image(path: Path, what: str, flags: int) -> np.ndarray:
     if not Path(path).is_file():
-        raise FrameError(f"{path}: colour image not found")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        raise FrameError(f"{path}: {what} image not found")
+    img = cv2.imread(str(path), flags)
     if img is None:
-        raise FrameError(f"{path}: cannot decode colour image (corrupt or not an image)")
+        raise FrameError(f"{path}: cannot decode {what} image (corrupt or not an image)")
     return img
 
 
+def _read_color(path: Path) -> np.ndarray:
+    return _read_image(path, "colour", cv2.IMREAD_COLOR)
+
+
 def _read_depth_raw(path: Path) -> np.ndarray:
-    if not Path(path).is_file():
-        raise FrameError(f"{path}: depth image not found")
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if d is None:
-        raise FrameError(f"{path}: cannot decode depth image (corrupt or not an image)")
+    d = _read_image(path, "depth", cv2.IMREAD_UNCHANGED)
     if d.ndim != 2 or d.dtype != np.uint16:
         raise FrameError(f"{path}: depth must be a single-channel uint16 PNG, got {d.dtype} with shape {d.shape}")
     return d
@@ -244,6 +244,15 @@ def _match_times(frame_ts: np.ndarray, pose_ts: np.ndarray) -> np.ndarray:
     out = np.full(len(frame_ts), -1, dtype=np.int64)
     if len(pose_ts) == 0 or len(frame_ts) == 0:
         return out
+    order = np.argsort(pose_ts, kind="stable")
+    sp = np.asarray(pose_ts, np.float64)[order]
+    t = np.asarray(frame_ts, np.float64)
+    hi = np.clip(np.searchsorted(sp, t), 0, len(sp) - 1)       # the pose at or after t ...
+    lo = np.clip(hi - 1, 0, len(sp) - 1)                         # ... and the one before it
+    best = np.where(np.abs(sp[lo] - t) <= np.abs(sp[hi] - t), lo, hi)
+    hit = np.abs(sp[best] - t) <= POSE_MATCH_S
+    out[hit] = order[best[hit]]
+    return out
     order = np.argsort(pose_ts, kind="stable")
     sp = np.asarray(pose_ts, np.float64)[order]
     pos = np.searchsorted(sp, frame_ts)
