@@ -35,6 +35,9 @@ DIVERSITY = (0.10, 10.0)
 # Keyframe views kept between queries, least recently used first out; what one costs is measured
 # in docs/bench_memory.md.
 VIEW_CACHE = 16
+# Milliseconds a frame may take, decode included, before it ends "not localized (budget)": chosen
+# where it cost no accuracy on the protocols (BENCHMARKS.md, "Session 7").
+BUDGET_MS = 1000.0
 
 Alpha = Union[float, Literal["auto"]]
 
@@ -67,6 +70,7 @@ class LocalizerConfig:
     search: SearchBackend = "auto"           # retrieval index (retrieval.index.FusedIndex)
     view_cache: int = VIEW_CACHE             # keyframe views kept between queries
     parallel: bool | None = None             # local features beside retrieval (None: with two or more cores)
+    budget_ms: float | None = BUDGET_MS      # per frame; past it no stage starts (None or 0: no budget)
     pose: PoseConfig = field(default_factory=PoseConfig)
 
     def __post_init__(self):
@@ -86,6 +90,12 @@ class LocalizerConfig:
             raise InputError(f"threads must be at least 1 (or None: all cores), got {self.threads}")
         if self.max_features is not None and int(self.max_features) < 1:
             raise InputError(f"max_features must be at least 1, got {self.max_features}")
+        if self.budget_ms is not None:
+            b = float(self.budget_ms)
+            if not b >= 0 or b == float("inf"):
+                raise InputError(f"budget_ms must be a number of milliseconds >= 0 (0 or None: no budget), "
+                                 f"got {self.budget_ms!r}")
+            set_("budget_ms", b or None)
         if self.diversity is not None:
             m, d = (float(x) for x in self.diversity)
             if m < 0 or d < 0:

@@ -35,11 +35,12 @@ import cv2
 import numpy as np
 
 from .config import LocalizerConfig, localizer_config
+from .core.budget import BudgetExceeded, Deadline
 from .core.camera import Intrinsics
 from .core.cpu import usable_cores
 from .core.errors import InputError, MismatchError
 from .features.base import GlobalDescriptor, LocalExtractor
-from .features.factory import make_global_descriptors, make_local_extractor
+from .features.factory import make_global_descriptors, map_local_extractor
 from .inference.onnx_model import resolve_engine
 from .map.format import RelocMap, check_compatible, load_map
 from .pose.config import PoseConfig, scale_factor, scaled
@@ -191,12 +192,36 @@ class Localizer:
         if config.features is not None and config.features != backend:
             raise MismatchError(f"{map_path}: map built with {backend!r} features, asked for {config.features!r}; "
                                 f"rebuild it with reloc-map build --features {config.features}")
-        extractor = make_local_extractor(backend, max_features=config.max_features or h["features"]["max_features"],
-                                         threads=config.threads, precision=precision, engine=engine)
+        extractor = map_local_extractor(h, max_features=config.max_features, threads=config.threads,
+                                        precision=precision, engine=engine)
         g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=config.threads, precision=precision,
                                                engine=engine)
         check_compatible(h, map_path, extractor.describe(), g_rgb.describe(), g_dep.describe(), precision=precision)
-        return cls(rmap, extractor, g_rgb, g_dep, replace(config, precision=precision))
+        loc = cls(rmap, extractor, g_rgb, g_dep, replace(config, precision=precision))
+        loc.warm_up()
+        return loc
+
+    def describe_runtime(self) -> str:
+        """One line: what runs the networks, at which precision and resolution, with what budget."""
+        side = getattr(self.extractor, "max_side", None)
+        budget = self.config.budget_ms
+        return (f"engine {self.engine or 'none (classical features)'}, models {self.precision}, local features "
+                f"{self.map.header['features']['backend']} at "
+                + (f"{side} px (longer side)" if side else "the frames' size")
+                + f", {'parallel stages' if self.parallel else 'one stage after the other'}, budget "
+                + (f"{budget:g} ms per frame" if budget else "none"))
+
+    def warm_up(self) -> float:
+        """One pass of each network on a blank frame of the map's size, so that the first query is
+        as fast as the others (a runtime allocates and picks its kernels on its first call; without
+        this the first frame can take several times its budget). Returns the milliseconds it took."""
+        t = time.perf_counter()
+        W, H = self.intrinsics.width, self.intrinsics.height
+        blank = np.zeros((H, W, 3), np.uint8)
+        self.extractor(blank)
+        self.global_rgb(blank)
+        self.global_depth(np.zeros((H, W), np.float32))
+        return (time.perf_counter() - t) * 1e3
 
     # ----------------------------------------------------------------- per frame
 
@@ -335,9 +360,24 @@ class Localizer:
             return self._localize(color, depth, intr, t_all, local, tm0)
 
     def _localize(self, color, depth, intr: Intrinsics, t_all: float, local, tm0: dict) -> LocalizationResult:
-        """The stages after the inputs: ``local`` is the worker's features future (None: extract here)."""
-        idx, dist, a, stats, tm = self.retrieve(color, depth)
-        tm = {**tm0, **tm}
+        """The stages after the inputs: ``local`` is the worker's features future (None: extract
+        here). Past ``config.budget_ms`` (from ``t_all``) no further stage starts: the frame ends
+        not localized with the reason ``budget (...)``."""
+        deadline = Deadline(self.config.budget_ms, t_all)
+        tm = dict(tm0)
+        try:
+            return self._stages(color, depth, intr, t_all, local, tm, deadline)
+        except BudgetExceeded as e:
+            tm["total"] = (time.perf_counter() - t_all) * 1e3
+            return LocalizationResult(ok=False, status="not_localized", reason=str(e), pose=None, confidence=0.0,
+                                      inliers=0, retrieved=[], timings=tm, decision={"budget_stage": e.stage})
+
+    def _stages(self, color, depth, intr: Intrinsics, t_all: float, local, tm: dict,
+                deadline: Deadline) -> LocalizationResult:
+        deadline.check("retrieval")
+        idx, dist, a, stats, tm_r = self.retrieve(color, depth)
+        tm.update(tm_r)
+        deadline.check("the keyframe views")
         t = time.perf_counter()
         views = [self.view(i) for i in idx]
         tm["views"] = (time.perf_counter() - t) * 1e3
@@ -354,8 +394,9 @@ class Localizer:
             t = time.perf_counter()
             feats, tm["local_features"] = local.result()
             tm["local_features_wait"] = (time.perf_counter() - t) * 1e3
+        deadline.check("the pose stage")
         t = time.perf_counter()
-        est = estimate_pose(feats, depth, intr, views, conf, scene=scene, executor=self._worker)
+        est = estimate_pose(feats, depth, intr, views, conf, scene=scene, executor=self._worker, deadline=deadline)
         tm["pose"] = (time.perf_counter() - t) * 1e3
         for k, v in (getattr(est, "timings", None) or {}).items():
             tm[f"pose.{k}"] = float(v)

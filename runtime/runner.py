@@ -74,6 +74,7 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
     t_load = time.perf_counter()
     loc = Localizer.from_map(mpath, config)
     load_ms = (time.perf_counter() - t_load) * 1e3
+    log(loc.describe_runtime())
     diversity = config.diversity
     settings = {"format": RUN_FORMAT, "queries": str(Path(queries).resolve()), "map": str(Path(mpath).resolve()),
                 "features": loc.map.header["features"]["backend"], "global": loc.map.header["global"]["type"],

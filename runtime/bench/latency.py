@@ -63,7 +63,8 @@ def drop_page_cache(map_path) -> bool:
 
 def _percentiles(xs) -> dict:
     a = np.asarray(xs, dtype=np.float64)
-    return {"median": round(float(np.median(a)), 2), "p90": round(float(np.percentile(a, 90)), 2)}
+    return {"median": round(float(np.median(a)), 2), "p90": round(float(np.percentile(a, 90)), 2),
+            "mean": round(float(a.mean()), 2), "max": round(float(a.max()), 2)}
 
 
 # The LocalizerConfig fields a latency configuration may set (the rest keep their defaults).
@@ -148,8 +149,7 @@ def memory_breakdown(queries: str, map_path: str, precision: str | None = None, 
     stages.append(("imports (cv2, onnxruntime, runtime)", rss_mib()))
     h = read_header(map_path)
     kw = {} if precision is None else {"precision": precision}
-    extractor = L.make_local_extractor(h["features"]["backend"], max_features=h["features"]["max_features"],
-                                       threads=threads, **kw)
+    extractor = L.map_local_extractor(h, threads=threads, **kw)
     g_rgb, g_dep = L.make_global_descriptors(h["global"]["type"], threads=threads, **kw)
     stages.append(("3 ONNX sessions", rss_mib()))
     dropped = drop_page_cache(map_path) if cold else False
@@ -252,17 +252,21 @@ def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, l
 
 
 def stage_table(rows: list[dict]) -> str:
-    """Markdown: one row per configuration, median (p90) ms per stage, and the ratio to the first."""
+    """Markdown: the CPU, then one row per configuration: median (p90) ms per stage, the total per
+    frame as median / mean / p90 / max, and the ratio to the first."""
+    from ..core.cpu import cpu_model
     stages = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in rows)]
-    head = (["features", "engine", "precision", "threads", "parallel"] + stages
+    head = (["features", "engine", "precision", "threads", "parallel"] + stages + ["total median / mean / p90 / max"]
             + ["q/s", "x first", "peak RSS MiB", "keyframes", "map MB /1k kf", "map load ms /1k kf", "localized"])
-    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out = [f"CPU: {cpu_model()}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = rows[0]["stages_ms"]["total"]["median"] if rows else 1.0
     for r in rows:
         st = r["stages_ms"]
         cells = [r["features"], r.get("engine", "onnxruntime"), r.get("precision", "fp32"), str(r["threads"] or "all"),
                  "yes" if r.get("parallel") else "no"]
         cells += [f"{st[s]['median']} ({st[s]['p90']})" if s in st else "" for s in stages]
+        t = st["total"]
+        cells.append(" / ".join(f"{t.get(k, float('nan')):.1f}" for k in ("median", "mean", "p90", "max")))
         cells += [str(r["queries_per_s"]), f"{st['total']['median'] / base:.2f}", str(r["peak_rss_mib"]),
                   str(r.get("map_keyframes", "")), str(r.get("map_mb_per_1000_keyframes", "")),
                   str(r.get("map_load_ms_per_1000_keyframes", "")), f"{r['localized']}/{r['queries']}"]

@@ -96,13 +96,8 @@ def machine_info() -> dict:
     import onnxruntime
     info = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
             "onnxruntime": onnxruntime.__version__, "opencv": cv2.__version__, "numpy": np.__version__}
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                info["cpu"] = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from ..core.cpu import cpu_model
+    info["cpu"] = cpu_model()
     return info
 
 

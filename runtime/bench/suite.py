@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import platform
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..core.cpu import cpu_model  # noqa: F401  (re-exported: cli.bench prints it)
 from ..core.errors import FrameError, InputError, RelocError
 from ..core.jsonfile import read_json
 from ..eval.metrics import evaluate
@@ -112,22 +111,6 @@ def trusted_metrics(run_dir, query_dir, trusted_path) -> dict:
     keep = read_trusted(trusted_path)
     gt = {f.name: f.pose for f in open_frames(query_dir) if f.index in keep and f.pose is not None}
     return evaluate(read_results(run_dir), gt)
-
-
-def cpu_model() -> str:
-    """The processor's name and how many cores this process may use (timings depend on both)."""
-    name = ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    name = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    name = name or platform.processor() or platform.machine()
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"{name}, {cores} cores"
 
 
 def check_alpha(text: str) -> str:

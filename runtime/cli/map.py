@@ -28,7 +28,7 @@ from ..features.factory import default_features, default_global
 from ..io.frames import open_frames
 from ..map.format import load_map, read_header, verify_checksums, write_header
 from ..mapping.build import build_map
-from .options import models_options, run_cli, tum_options
+from .options import models_options, positive_int, run_cli, tum_options
 
 
 def parse_motion(text: str | None):
@@ -52,7 +52,8 @@ def cmd_build(a) -> int:
     out = build_map(frames, a.out, features=features, global_desc=gkind, max_features=a.max_features,
                     keyframe_motion=a.keyframe_motion, calibrate=not a.no_calibrate, calib_frames=a.calib_frames,
                     seed=a.seed, threads=a.threads, skip_unposed=a.skip_unposed, progress=progress,
-                    log=lambda m: print(m, file=sys.stderr), precision=a.precision)
+                    log=lambda m: print(m, file=sys.stderr), precision=a.precision,
+                    max_side=a.local_side)
     m = load_map(out)
     print(f"wrote {out}: {len(m)} keyframes, features {features}, global {gkind}, models {a.precision}, "
           f"{m.header['features']['keypoints']} keypoints ({m.header['features']['valid_points']} with depth), "
@@ -112,7 +113,7 @@ def describe(m) -> str:
 
 def cmd_calibrate(a) -> int:
     """Calibrate an existing map on its own keyframes (their depth read from the source frames)."""
-    from ..features.factory import make_local_extractor
+    from ..features.factory import map_local_extractor
     from ..mapping.calibrate import calibrate
     m = load_map(a.map)
     src_path = a.frames or m.header["source"]["path"]
@@ -126,8 +127,7 @@ def cmd_calibrate(a) -> int:
     h = dict(m.header)
     h["scene"] = {"median_depth": m.median_depth()}
     m.header = h
-    f = h["features"]
-    extractor = make_local_extractor(f["backend"], max_features=f["max_features"], precision=m.precision)
+    extractor = map_local_extractor(h, precision=m.precision)
     h.update(calibrate(m, lambda k: byname[names[k]], extractor, seed=a.seed, progress=progress))
     write_header(a.map, h)
     print(describe(load_map(a.map)))
@@ -161,6 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("frames", help="frame directory with poses (native, TUM RGB-D or 7-Scenes)")
     p.add_argument("--out", required=True, type=Path, help="map folder to write (replaced if it is a map)")
     p.add_argument("--max-features", type=int, default=2000, help="keypoints per keyframe (default 2000)")
+    p.add_argument("--local-side", type=positive_int, default=None, metavar="PIXELS",
+                   help="learned local features: the longer side in pixels the network sees, for the keyframes "
+                        "and for every query of this map (default: the frames' own size)")
     p.add_argument("--keyframe-motion", type=parse_motion, default=None, metavar="METRES,DEGREES",
                    help="keep a frame only when it moved this far or turned this much from the last kept one "
                         "(default: keep every frame)")

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-from ..config import DIVERSITY, LocalizerConfig, parse_alpha
+from ..config import BUDGET_MS, DIVERSITY, LocalizerConfig, parse_alpha
 from ..core.choices import ENGINES, GLOBAL_KINDS, LOCAL_FEATURES, PRECISIONS, REFINEMENTS
 from ..core.errors import InputError, RelocError
 from ..pose.config import POSE_PRESETS
@@ -57,6 +57,10 @@ def localizer_options() -> argparse.ArgumentParser:
                         "them per CPU)")
     p.add_argument("--alpha", type=_alpha, default=0.5,
                    help="Net-AF weight of RGB in [0, 1], or 'auto' (the map's calibration; default 0.5)")
+    p.add_argument("--budget-ms", type=_budget, default=BUDGET_MS, metavar="MS",
+                   help="time budget per frame, decode included: past it no further stage starts and the "
+                        "frame ends 'not localized (budget)' (0: none; default "
+                        + (f"{BUDGET_MS:g}" if BUDGET_MS else "none") + ")")
     p.add_argument("--topk", type=positive_int, default=5, help="keyframes retrieved per query (default 5)")
     p.add_argument("--diversity", type=_diversity, default=DIVERSITY, metavar="METRES,DEGREES|none",
                    help="pass over retrieved keyframes this close to a better-ranked one, the metres scaled "
@@ -88,7 +92,7 @@ def tum_options() -> argparse.ArgumentParser:
 
 def config_from_args(a: argparse.Namespace) -> LocalizerConfig:
     """The ``LocalizerConfig`` of parsed flags (those a parser does not have keep their defaults)."""
-    keys = ("features", "global_desc", "precision", "threads", "engine", "alpha", "topk", "diversity")
+    keys = ("features", "global_desc", "precision", "threads", "engine", "alpha", "topk", "diversity", "budget_ms")
     conf = LocalizerConfig(**{k: getattr(a, k) for k in keys if hasattr(a, k)})
     changes = {}
     if getattr(a, "pose", None) is not None:
@@ -136,6 +140,14 @@ def positive_int(text: str) -> int:
     if v < 1:
         raise ValueError(f"must be at least 1, got {v}")
     return v
+
+
+@_argtype
+def _budget(text: str):
+    v = float(text)
+    if not 0 <= v < float("inf"):
+        raise ValueError(f"must be milliseconds >= 0 (0: no budget), got {text!r}")
+    return v or None
 
 
 @_argtype

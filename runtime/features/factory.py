@@ -28,17 +28,22 @@ def default_features() -> str:
 
 
 def make_local_extractor(name: str, max_features: int = 2000, threads: int | None = None,
-                         precision: str = "fp32", engine: str = "auto"):
+                         precision: str = "fp32", engine: str = "auto", max_side: int | None = None):
     """A ``LocalExtractor`` by backend name; each carries ``.name`` and ``.sha256`` (None for OpenCV).
 
     ``precision`` picks the shipped ONNX variant of a learned backend (models/<stem>.<precision>.onnx);
     ``engine`` runs it: ``auto`` (default: OpenVINO when installed, else onnxruntime),
     ``onnxruntime`` or ``openvino`` (the optional ``openvino`` extra; ``onnx_model.resolve_engine``).
-    The OpenCV backends have no model and ignore both.
+    ``max_side`` (learned backends): the longer side in pixels the network sees (None: the
+    image's own size). The OpenCV backends have no model and ignore ``precision`` and ``engine``;
+    they take no ``max_side``.
     """
     name = name.lower()
     _check_precision(precision)
     if name in OPENCV_FEATURES:
+        if max_side is not None:
+            raise InputError(f"local backend {name!r} runs at the image's own size: max_side is for the learned "
+                             f"backends ({', '.join(ONNX_FEATURES)})")
         from .opencv import make_opencv_extractor
         return make_opencv_extractor(name, max_features)
     if name in ONNX_FEATURES:
@@ -47,8 +52,19 @@ def make_local_extractor(name: str, max_features: int = 2000, threads: int | Non
             raise ModelError(f"local backend {name!r}: no {precision} ONNX model installed in models/ "
                              f"(reloc-export writes it); OpenCV backends need none: {', '.join(OPENCV_FEATURES)}")
         from .local_onnx import OnnxLocalExtractor
-        return OnnxLocalExtractor(path, top_k=max_features, threads=threads, engine=engine)
+        return OnnxLocalExtractor(path, top_k=max_features, threads=threads, engine=engine, max_side=max_side)
     raise InputError(f"unknown feature backend {name!r}; one of {', '.join(LOCAL_FEATURES)}")
+
+
+def map_local_extractor(header: dict, max_features: int | None = None, threads: int | None = None,
+                        precision: str | None = None, engine: str = "auto"):
+    """The local extractor a map's header names: its backend, number of features (``max_features``
+    overrides it) and the resolution its keyframes were seen at (``features.max_side``; absent in a
+    map built before it was recorded: the image's own size). ``precision`` None: the map's."""
+    f = header["features"]
+    return make_local_extractor(f["backend"], max_features=int(max_features or f["max_features"]), threads=threads,
+                                precision=precision or header.get("precision") or "fp32", engine=engine,
+                                max_side=f.get("max_side"))
 
 
 def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None, precision: str = "fp32",

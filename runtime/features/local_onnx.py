@@ -80,7 +80,8 @@ class OnnxLocalExtractor:
     """A ``LocalExtractor`` running a local-feature ONNX model (kind ``local``)."""
 
     def __init__(self, path=None, top_k: int | None = None, threads: int | None = None,
-                 threshold: float | None = None, nms_radius: int | None = None, engine: str = "onnxruntime"):
+                 threshold: float | None = None, nms_radius: int | None = None, engine: str = "onnxruntime",
+                 max_side: int | None = None):
         if path is None:
             from ..inference.onnx_model import default_model_path
             path = default_model_path("local")
@@ -88,6 +89,16 @@ class OnnxLocalExtractor:
         if self.model.kind != "local":
             raise ModelError(f"{self.model.path}: a {self.model.kind} model, not a local-feature model")
         meta = self.model.meta
+        # ``max_side``: the network sees the image scaled down so that its longer side is at most
+        # this many pixels (None: the model's own size rule); keypoints still come back in the
+        # original image's pixels. A map records it (``features.max_side``), so that its keyframes
+        # and its queries are seen at one scale.
+        self.max_side = None if max_side is None else int(max_side)
+        if self.max_side is not None:
+            if self.max_side < 32:
+                raise ModelError(f"max_side must be at least 32 pixels, got {max_side}")
+            meta = {**meta, "size_rule": {**meta.get("size_rule", {}), "max_side": self.max_side}}
+        self.meta = meta
         pp = meta.get("postprocess", {})
         self.top_k = int(top_k if top_k is not None else pp.get("top_k", 4096))
         self.threshold = float(threshold if threshold is not None else pp.get("threshold", 0.05))
@@ -104,11 +115,12 @@ class OnnxLocalExtractor:
         self.preprocessing = None            # in the model's own metadata (OnnxModel.meta)
 
     def describe(self) -> dict:
-        return {"name": self.name, "sha256": self.sha256, "precision": self.model.export_precision}
+        return {"name": self.name, "sha256": self.sha256, "precision": self.model.export_precision,
+                "max_side": self.max_side}
 
     def dense(self, color_bgr: np.ndarray):
         """The raw network outputs for one image, and the ``Resize`` of its input."""
-        x, rs = prepare_color(color_bgr, self.model.meta)
+        x, rs = prepare_color(color_bgr, self.meta)
         return self.model.run(x), rs
 
     def __call__(self, color_bgr: np.ndarray) -> Features:

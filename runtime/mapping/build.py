@@ -29,7 +29,7 @@ def select_keyframes(poses: list[np.ndarray], motion_m: float | None, motion_deg
 def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail", max_features: int = 2000,
               keyframe_motion: tuple[float, float] | None = None, calibrate: bool = True,
               calib_frames: int = 40, seed: int = 0, threads: int | None = None, skip_unposed: bool = False,
-              progress=None, log=None, precision: str = "fp32") -> Path:
+              progress=None, log=None, precision: str = "fp32", max_side: int | None = None) -> Path:
     """Build a map folder from a frame directory (or an open FrameSource) with camera-to-world poses.
 
     ``features`` names the local backend (xfeat, superpoint, sift, asift, orb), ``global_desc`` the
@@ -57,7 +57,8 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
     kfs = [posed[i] for i in keep]
     if precision not in PRECISIONS:
         raise InputError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
-    extractor = make_local_extractor(features, max_features=max_features, threads=threads, precision=precision)
+    extractor = make_local_extractor(features, max_features=max_features, threads=threads, precision=precision,
+                                     max_side=max_side)
     g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads, precision=precision)
     intr = src.intrinsics
     sw, sh = SMALL_W, SMALL_H
@@ -138,6 +139,7 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         "depth_scale": float(src.depth_scale),
         "precision": precision,
         "features": {"name": extractor.name, "backend": features, "max_features": int(max_features),
+                     "max_side": None if max_side is None else int(max_side),
                      "dim": dim, "binary": bool(desc_dtype == np.uint8),
                      "sha256": extractor.sha256, "precision": extractor.describe()["precision"],
                      "keypoints": int(offsets[-1]),

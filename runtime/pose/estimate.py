@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ..core.budget import NO_DEADLINE, Deadline
 from ..core.camera import Intrinsics
 from ..core.errors import InputError
 from ..core.geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
@@ -173,12 +174,14 @@ def _refine_pnp(T_wc, Xw, uv, intr: Intrinsics):
 
 def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, intrinsics: Intrinsics,
                   candidates, conf: PoseConfig | None = None, scene: DepthQuery | None = None,
-                  executor=None) -> PoseEstimate:
+                  executor=None, deadline: Deadline = NO_DEADLINE) -> PoseEstimate:
     """The query camera's pose T_wc from its features/depth and the retrieved keyframes (see module doc).
 
     ``scene``: the query depth against these candidates already prepared (``icp.DepthQuery``, e.g.
     built while the features were extracted); it changes no result. ``executor``: a
-    ``concurrent.futures`` executor whose free worker takes half of each descriptor matching."""
+    ``concurrent.futures`` executor whose free worker takes half of each descriptor matching.
+    ``deadline`` (``core.budget``) is asked before the refinement, the depth check and the
+    depth-only fallback start; once it is spent it raises ``BudgetExceeded``."""
     conf = conf or PoseConfig()
     if conf.method not in ("auto", "features", "icp"):
         raise InputError(f"PoseConfig.method must be auto, features or icp, got {conf.method!r}")
@@ -206,15 +209,17 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
             or scene.max_range != conf.icp.max_range or any(a is not b for a, b in zip(scene.candidates, cands)):
         scene = DepthQuery(query_depth, intrinsics, cands, conf.icp)
     if conf.method in ("auto", "features") and query_feats is not None and len(query_feats) > 0:
-        est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings, scene, executor)
+        est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings, scene, executor, deadline)
         if est.ok:
             return est
     if conf.method in ("auto", "icp") and scene.usable:
+        deadline.check("the depth-only fallback")
         t0 = time.perf_counter()
         init = None
         if est is not None and est.T_attempt is not None and est.inliers >= conf.icp.min_feature_inliers_as_seed:
             init = [est.T_attempt]
-        r = localize_depth(query_depth, intrinsics, cands, conf.icp, extra_hypotheses=init, scene=scene)
+        r = localize_depth(query_depth, intrinsics, cands, conf.icp, extra_hypotheses=init, scene=scene,
+                           deadline=deadline)
         timings["icp"] = (time.perf_counter() - t0) * 1e3
         icp_est = PoseEstimate(
             r.ok, r.T_wc if r.ok else None, reason=r.reason, confidence=r.confidence,
@@ -300,7 +305,7 @@ def _liftable(lifted, conf: PoseConfig) -> np.ndarray | None:
 
 
 def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings, scene: DepthQuery,
-                  executor=None) -> PoseEstimate:
+                  executor=None, deadline: Deadline = NO_DEADLINE) -> PoseEstimate:
     t0 = time.perf_counter()
     solved = None
     # every query keypoint lifted once: the matching's choice, the solvers and the gate index it
@@ -339,6 +344,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     refined = {}
     T_depth = None          # the pose that fits the query depth: what the depth check tests
     if ("icp" in conf.refine or "joint" in conf.refine) and method == "kabsch" and scene.usable:
+        deadline.check("the depth refinement")
         rs = scene if conf.refine_targets == "all" else scene.subset(np.unique(ci[inl]))
         rc = rs.candidates
         if "joint" in conf.refine:
@@ -361,6 +367,8 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
                                          f"{conf.icp.max_refine_shift:.3f} m / {conf.icp.max_refine_turn:.1f} deg)")
     if conf.refine:
         timings["refine"] = (time.perf_counter() - t2) * 1e3
+    if conf.depth_check and method == "kabsch" and scene.usable:
+        deadline.check("the depth check")
     est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
                 T_check=T_depth)
     est.details.update(refined)

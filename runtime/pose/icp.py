@@ -20,6 +20,7 @@ from functools import cached_property
 
 import numpy as np
 
+from ..core.budget import NO_DEADLINE, Deadline
 from ..core.camera import Intrinsics
 from ..core.geometry import inv_se3, rotation_error_deg, rotvec_to_R, se3, transform
 
@@ -29,12 +30,15 @@ class IcpConfig:
     strides: tuple = (16, 8, 8)          # query depth subsampling per level (full-resolution pixels)
     thresholds: tuple = (0.25, 0.10, 0.04)   # association distance per level (metres)
     iterations: tuple = (10, 10, 8)
-    max_points: int = 2500               # source points per level (seeded subsample beyond this)
-    keep_after_coarse: int = 3           # hypotheses kept after the coarse level
+    # source points per level (seeded subsample beyond this) and the hypotheses kept after the coarse
+    # level: the fewest that lost no query on the protocols (BENCHMARKS.md, "Session 7")
+    max_points: int = 1200
+    keep_after_coarse: int = 2
     search_step: float = 0.15            # metres: translation grid around candidate poses (0: off)
     search_candidates: int = 2           # ... around the first this many candidates
     search_keep: int = 4                 # ... best grid hypotheses (by a quick score) that go to ICP
-    search_points: int = 600
+    search_points: int = 300             # points of the quick score of the grid hypotheses
+    check_points: int = 2500             # source points of the depth check (depth_evidence)
     max_range: float = 6.0               # query depth beyond this is ignored (metres)
     noise_weights: bool = True           # weight residuals by 1/sigma(z)^2 of a Kinect-like sensor
     huber: float = 0.02                  # metres
@@ -540,9 +544,10 @@ def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.G
 
 
 def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, conf: IcpConfig | None = None,
-                   extra_hypotheses=None, scene: DepthQuery | None = None) -> IcpResult:
+                   extra_hypotheses=None, scene: DepthQuery | None = None, deadline: Deadline = NO_DEADLINE) -> IcpResult:
     """Depth-only pose of the query against the candidates' depth (module doc); gated. ``scene``:
-    the same query and candidates already prepared (``DepthQuery``)."""
+    the same query and candidates already prepared (``DepthQuery``). ``deadline`` is asked before
+    each ICP run (``core.budget``: it raises ``BudgetExceeded`` once the frame's budget is spent)."""
     conf = conf or IcpConfig()
     sc = _scene(query_depth, intrinsics, candidates, conf, scene)
     if sc.stack is None:
@@ -555,10 +560,12 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     if len(levels[-1]) < 50:
         return IcpResult(False, None, reason=f"too little valid query depth ({len(levels[-1])} points)")
     hyps = [t.T_wc.copy() for t in targets.targets] + [np.asarray(h, np.float64) for h in (extra_hypotheses or [])]
+    deadline.check("the depth-only fallback")
     hyps += _grid_hypotheses(levels[0], targets, conf, rng)
     # coarse level for every hypothesis, keep the best few
     scored = []
     for h in hyps:
+        deadline.check("a depth-only hypothesis")
         T = align(levels[0], targets, h, conf.thresholds[0], conf.iterations[0], conf.huber, conf.noise_weights,
                   conf.tolerance)
         ev = evaluate(levels[0], targets, T, conf.thresholds[-1] * 2, _fs(conf))
@@ -566,6 +573,7 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     scored.sort(key=lambda x: -x[0])
     finals = []
     for _, T in scored[: max(conf.keep_after_coarse, 1)]:
+        deadline.check("a depth-only refinement")
         for lvl in range(1, len(levels)):
             T = align(levels[lvl], targets, T, conf.thresholds[lvl], conf.iterations[lvl], conf.huber,
                       conf.noise_weights, conf.tolerance)
@@ -663,7 +671,7 @@ def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     if sc.stack is None:
         return None
     rng = np.random.default_rng(conf.seed)
-    src = _subsample(sc.points(conf.strides[-1]), conf.max_points, rng)
+    src = _subsample(sc.points(conf.strides[-1]), conf.check_points, rng)
     if len(src) < 50:
         return None
     return evaluate(src, sc.stack, T, conf.inlier_distance, _fs(conf))
