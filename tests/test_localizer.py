@@ -91,12 +91,16 @@ def test_bad_input_is_refused_clearly(kitchen, localizer):
         Localizer.from_map(kitchen[1], features="orb")
 
 
-def test_no_depth_falls_back_and_empty_depth_is_not_a_crash(kitchen, localizer):
+def test_no_depth_falls_back_and_empty_depth_is_not_a_crash(kitchen, localizer, tmp_path):
     src, _ = kitchen
     q = src[QUERY_IDX[5]]
-    # the default top-5 (the shared fixture retrieves 3: this query's PnP then ends at 3.1 px
-    # against the gate's 3.0)
-    r = Localizer.from_map(kitchen[1], alpha="auto").localize(q.color(), None, q.intrinsics)   # PnP on 2D-3D
+    # 2D-3D poses rest on the keypoints' pixel positions: a map whose features see the frames at
+    # their own size (the shared fixture's calibration chose 480 px, where this query's PnP ends
+    # at 3.4 px against the gate's 3.0; mapping/resolution.py records that trade-off). The default
+    # top-5 (with the fixture's top-3 it ends at 3.1 px).
+    full = build_map(src.with_indices(MAP_IDX), tmp_path / "full.map", features="xfeat", max_features=1024,
+                     calib_frames=10, max_side=None)
+    r = Localizer.from_map(full, alpha="auto").localize(q.color(), None, q.intrinsics)   # PnP on 2D-3D
     assert r.ok and r.method == "pnp" and _ok(r, q.pose, 0.10, 5.0), (r.status, r.reason)
     assert r.alpha == 1.0                                          # retrieval by colour alone
     r0 = localizer.localize(q.color(), np.zeros_like(q.depth()), q.intrinsics)

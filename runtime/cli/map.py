@@ -45,6 +45,16 @@ def parse_motion(text: str | None):
     return parts[0] or None, parts[1] or None
 
 
+def _side(text: str):
+    t = text.strip().lower()
+    if t in ("auto", "full"):
+        return None if t == "full" else "auto"
+    try:
+        return positive_int(t)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"--local-side: auto, full or a number of pixels, got {text!r}") from None
+
+
 def cmd_build(a) -> int:
     features = a.features or default_features()
     gkind = a.global_desc or default_global()
@@ -72,7 +82,8 @@ def describe(m) -> str:
              f"  depth scale     {h['depth_scale']:g} units per metre",
              f"  precision       {m.precision}" + ("" if h.get("precision") else " (not recorded: built before it was)"),
              f"  features        {f['backend']} ({f['name']}), dim {f['dim']}{' binary' if f['binary'] else ''}, "
-             f"{f['keypoints']} keypoints, {f['valid_points']} with depth, max {f['max_features']}"
+             f"{f['keypoints']} keypoints, {f['valid_points']} with depth, max {f['max_features']}, seen at "
+             + (f"{f['max_side']} px" if f.get("max_side") else "the frames' size")
              + (f", sha256 {f['sha256'][:16]}" if f.get("sha256") else "")]
     for role in ("rgb", "depth"):
         g = h["global"][role]
@@ -161,9 +172,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("frames", help="frame directory with poses (native, TUM RGB-D or 7-Scenes)")
     p.add_argument("--out", required=True, type=Path, help="map folder to write (replaced if it is a map)")
     p.add_argument("--max-features", type=int, default=2000, help="keypoints per keyframe (default 2000)")
-    p.add_argument("--local-side", type=positive_int, default=None, metavar="PIXELS",
+    p.add_argument("--local-side", type=_side, default="auto", metavar="auto|full|PIXELS",
                    help="learned local features: the longer side in pixels the network sees, for the keyframes "
-                        "and for every query of this map (default: the frames' own size)")
+                        "and every query of this map; auto (default): a smaller size where the map's own "
+                        "keyframes show it costs no correct pose, else the frames' size; full: the frames' size")
     p.add_argument("--keyframe-motion", type=parse_motion, default=None, metavar="METRES,DEGREES",
                    help="keep a frame only when it moved this far or turned this much from the last kept one "
                         "(default: keep every frame)")

@@ -7,7 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core.choices import PRECISIONS
+from dataclasses import replace
+
+from ..core.choices import ONNX_FEATURES, PRECISIONS
 from ..core.errors import FrameError, InputError
 from ..core.geometry import lift_keypoints, rotation_error_deg, transform, translation_error
 from ..map.format import MAP_FORMAT, SMALL_H, SMALL_W, RelocMap, _json_safe, save_map, small_depth, to_mm
@@ -26,17 +28,68 @@ def select_keyframes(poses: list[np.ndarray], motion_m: float | None, motion_deg
     return keep
 
 
+class _LocalLists:
+    """One extractor's local features of every keyframe, lifted to world points, as map arrays."""
+
+    def __init__(self, extractor, intr):
+        self.extractor, self.intr = extractor, intr
+        self.kp, self.desc, self.scores, self.pts, self.valid, self.offsets = [], [], [], [], [], [0]
+        self.depths = []
+
+    def add(self, color, depth, T) -> None:
+        feats = self.extractor(color)
+        pts_c, valid = lift_keypoints(feats.keypoints, depth, self.intr)
+        self.kp.append(feats.keypoints.astype(np.float32))
+        self.desc.append(feats.descriptors)
+        self.scores.append(feats.scores.astype(np.float32))
+        self.pts.append(np.where(valid[:, None], transform(T, pts_c), 0.0).astype(np.float32))
+        self.valid.append(valid)
+        self.offsets.append(self.offsets[-1] + len(feats))
+
+    @property
+    def dim(self) -> int:
+        return int(self.desc[0].shape[1]) if self.desc else 0
+
+    def arrays(self) -> dict:
+        binary = bool(self.desc) and self.desc[0].dtype == np.uint8
+        return {"kp_offsets": np.array(self.offsets, np.int64),
+                "keypoints": np.concatenate(self.kp).reshape(-1, 2),
+                "descriptors": np.concatenate(self.desc).reshape(-1, self.dim).astype(
+                    np.uint8 if binary else np.float16),
+                "scores": np.concatenate(self.scores),
+                "points_w": np.concatenate(self.pts).reshape(-1, 3),
+                "valid": np.concatenate(self.valid).astype(bool)}
+
+    def views(self, arrays: dict, small_intr) -> list:
+        """Every keyframe as a ``KeyframeView`` with these features, as the map will store them
+        (float16 descriptors), and the map's small depth."""
+        from ..features.base import Features
+        from ..pose.view import KeyframeView
+        out = []
+        for k in range(len(self.kp)):
+            d = self.desc[k]
+            d = d if d.dtype == np.uint8 else d.astype(np.float16).astype(np.float32)
+            out.append(KeyframeView(str(arrays["names"][k]), np.asarray(arrays["T_wc"][k], np.float64),
+                                    Features(self.kp[k], d, self.scores[k]), self.pts[k].astype(np.float64),
+                                    np.asarray(self.valid[k], bool),
+                                    arrays["depth_small"][k].astype(np.float32) / 1000.0, small_intr))
+        return out
+
+
 def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail", max_features: int = 2000,
               keyframe_motion: tuple[float, float] | None = None, calibrate: bool = True,
               calib_frames: int = 40, seed: int = 0, threads: int | None = None, skip_unposed: bool = False,
-              progress=None, log=None, precision: str = "fp32", max_side: int | None = None) -> Path:
+              progress=None, log=None, precision: str = "fp32", max_side: int | str | None = "auto") -> Path:
     """Build a map folder from a frame directory (or an open FrameSource) with camera-to-world poses.
 
     ``features`` names the local backend (xfeat, superpoint, sift, asift, orb), ``global_desc`` the
     global descriptors (``thumbnail`` or ``netvlad``: the ONNX models in models/), ``precision``
     which of the shipped ONNX variants they use (fp32, fp16, int8; recorded in the header). With
     ``calibrate``, ``calib_frames`` keyframes (seeded choice) are degraded (``retrieval.degraded_copies``)
-    to fit the auto-alpha table stored in the header.
+    to fit the auto-alpha table stored in the header. ``max_side``: the longer side in pixels the
+    learned local features see (None: the frames' size); ``"auto"`` (with ``calibrate``, learned
+    features, frames larger than ``resolution.AUTO_SIDE``): the smaller size where the map's own
+    keyframes show no loss (``resolution.choose_side``), else the frames' size.
     """
     from ..features.factory import make_global_descriptors, make_local_extractor
     from ..io.frames import FrameSource, open_frames
@@ -57,15 +110,26 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
     kfs = [posed[i] for i in keep]
     if precision not in PRECISIONS:
         raise InputError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
-    extractor = make_local_extractor(features, max_features=max_features, threads=threads, precision=precision,
-                                     max_side=max_side)
-    g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads, precision=precision)
     intr = src.intrinsics
+    if max_side == "auto":
+        from .resolution import candidate_side
+        fixed = None
+        trial = candidate_side(intr.width, intr.height) if calibrate and features in ONNX_FEATURES else None
+    elif max_side is None or (isinstance(max_side, int) and max_side > 0):
+        fixed, trial = max_side, None
+    else:
+        raise InputError(f"max_side must be a number of pixels, None or 'auto', got {max_side!r}")
+    extractor = make_local_extractor(features, max_features=max_features, threads=threads, precision=precision,
+                                     max_side=fixed)
+    small = (make_local_extractor(features, max_features=max_features, threads=threads, precision=precision,
+                                  max_side=trial) if trial else None)
+    g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads, precision=precision)
     sw, sh = SMALL_W, SMALL_H
     small_intr = intr.scaled(sw, sh)
-    lists = {k: [] for k in ("names", "timestamps", "T_wc", "global_rgb", "global_depth", "keypoints",
-                             "descriptors", "scores", "points_w", "valid", "depth_small", "color_small")}
-    offsets = [0]
+    lists = {k: [] for k in ("names", "timestamps", "T_wc", "global_rgb", "global_depth", "depth_small",
+                             "color_small")}
+    local = _LocalLists(extractor, intr)
+    local_small = _LocalLists(small, intr) if small is not None else None
     valid_share = []
     median_depth = []
     t0 = time.perf_counter()
@@ -73,44 +137,51 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
     for fr in it:
         color, depth = fr.color(), fr.depth()
         T = np.asarray(fr.pose, dtype=np.float64)
-        feats = extractor(color)
-        pts_c, valid = lift_keypoints(feats.keypoints, depth, intr)
-        pts_w = np.where(valid[:, None], transform(T, pts_c), 0.0)
+        local.add(color, depth, T)
+        if local_small is not None:
+            local_small.add(color, depth, T)
         lists["names"].append(fr.name)
         lists["timestamps"].append(fr.timestamp)
         lists["T_wc"].append(T)
         lists["global_rgb"].append(g_rgb(color))
         lists["global_depth"].append(g_dep(depth))
-        lists["keypoints"].append(feats.keypoints.astype(np.float32))
-        lists["descriptors"].append(feats.descriptors)
-        lists["scores"].append(feats.scores.astype(np.float32))
-        lists["points_w"].append(pts_w.astype(np.float32))
-        lists["valid"].append(valid)
         lists["depth_small"].append(to_mm(small_depth(depth, sw, sh)))
         lists["color_small"].append(cv2.resize(color, (sw, sh), interpolation=cv2.INTER_AREA))
-        offsets.append(offsets[-1] + len(feats))
         valid_share.append(float((depth > 0).mean()))
         if (depth > 0).any():
             median_depth.append(float(np.median(depth[depth > 0])))
     build_s = time.perf_counter() - t0
-    dim = int(lists["descriptors"][0].shape[1]) if lists["descriptors"] else 0
-    desc_dtype = lists["descriptors"][0].dtype if lists["descriptors"] else np.float32
     arrays = {
         "names": np.array(lists["names"], dtype="<U128"),
         "timestamps": np.array(lists["timestamps"], np.float64),
         "T_wc": np.stack(lists["T_wc"]),
         "global_rgb": np.stack(lists["global_rgb"]).astype(np.float32),
         "global_depth": np.stack(lists["global_depth"]).astype(np.float32),
-        "kp_offsets": np.array(offsets, np.int64),
-        "keypoints": np.concatenate(lists["keypoints"]).reshape(-1, 2),
-        "descriptors": np.concatenate(lists["descriptors"]).reshape(-1, dim).astype(
-            np.uint8 if desc_dtype == np.uint8 else np.float16),
-        "scores": np.concatenate(lists["scores"]),
-        "points_w": np.concatenate(lists["points_w"]).reshape(-1, 3),
-        "valid": np.concatenate(lists["valid"]).astype(bool),
         "depth_small": np.stack(lists["depth_small"]),
         "color_small": np.stack(lists["color_small"]),
     }
+    median = round(float(np.median(median_depth)), 4) if median_depth else None
+    side_choice = None
+    if local_small is not None:
+        from ..pose.config import pose_preset, scale_factor, scaled
+        from .resolution import choose_side
+        ref = pose_preset("default").ref_depth
+        confs = [replace(scaled(pose_preset(name), scale_factor(median or ref, ref)), refine_check=True)
+                 for name in ("default", "baseline")]
+        side_choice = choose_side(local.views(arrays, small_intr), local_small.views(arrays, small_intr),
+                                  lambda k: (kfs[k].color(), kfs[k].depth()), intr, extractor, small, confs,
+                                  median or ref, small.max_side, seed=seed, progress=progress)
+        if side_choice["max_side"] is not None:
+            local, extractor = local_small, small
+        if log:
+            at = f"{side_choice['max_side']} px" if side_choice["max_side"] else "the frames' own size"
+            why = side_choice.get("reason") or (
+                f"correct held-out poses {side_choice['correct_full']} at the frames' size, "
+                f"{side_choice['correct_small']} at {side_choice['candidate']} px (pose stage, then baseline: "
+                "as recorded, darkened)")
+            log(f"local features at {at}: {why}")
+    arrays.update(local.arrays())
+    dim, binary = local.dim, arrays["descriptors"].dtype == np.uint8
     calibration = None
     if calibrate and len(kfs) >= 3:
         rng = np.random.default_rng(seed)
@@ -127,7 +198,6 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         except ValueError as e:
             if log:
                 log(f"auto-alpha not calibrated: {e}")
-    median = round(float(np.median(median_depth)), 4) if median_depth else None
     header = {
         "format": MAP_FORMAT,
         "created_unix": time.time(),
@@ -139,11 +209,11 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         "depth_scale": float(src.depth_scale),
         "precision": precision,
         "features": {"name": extractor.name, "backend": features, "max_features": int(max_features),
-                     "max_side": None if max_side is None else int(max_side),
-                     "dim": dim, "binary": bool(desc_dtype == np.uint8),
+                     "max_side": getattr(extractor, "max_side", None),
+                     "dim": dim, "binary": bool(binary),
                      "sha256": extractor.sha256, "precision": extractor.describe()["precision"],
-                     "keypoints": int(offsets[-1]),
-                     "valid_points": int(arrays["valid"].sum())},
+                     "keypoints": int(arrays["kp_offsets"][-1]),
+                     "valid_points": int(arrays["valid"].sum()), "side_choice": side_choice},
         "global": {"type": global_desc, "rgb": g_rgb.describe(), "depth": g_dep.describe()},
         "models": {"global-rgb": g_rgb.sha256, "global-depth": g_dep.sha256,
                    "local": extractor.sha256},

@@ -68,8 +68,10 @@ def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_di
     precision = precision or "fp32"
     if precision not in PRECISIONS:
         raise InputError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
+    # "side": maps built since the local features' resolution is chosen per map (build_map max_side
+    # "auto"); a map cached before is rebuilt once rather than kept at the frames' size
     key = (f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{precision}-"
-           f"{_models_tag(features, global_desc, precision)}")
+           f"{_models_tag(features, global_desc, precision)}-side")
     out = Path(cache_dir) / key
     if (out / "header.json").is_file():
         try:
