@@ -262,3 +262,49 @@ def test_select_splits_a_sequence_without_copying(tmp_path, capsys):
     assert frames_main(["select", str(src), str(tmp_path / "x"), "--range", "99:"]) == 2
     assert "no frame in 99:" in capsys.readouterr().err
     assert frames_main(["select", str(src), str(tmp_path / "even")]) == 2          # not over another folder
+
+
+def test_a_truncated_jpeg_is_refused_by_name(tmp_path):
+    """libjpeg decodes a cut JPEG into a partly grey image with only a warning: the reader names the
+    file instead; the whole file reads as before."""
+    import cv2
+    img = (np.random.default_rng(0).random((48, 64, 3)) * 255).astype(np.uint8)
+    intr = Intrinsics(64, 48, 60.0, 60.0, 31.5, 23.5)
+    with FrameWriter(tmp_path / "f", intr, color_ext=".jpg") as w:
+        w.add(img, np.full((48, 64), 1.0, np.float32), 0.0, np.eye(4))
+        w.add(img, np.full((48, 64), 1.0, np.float32), 0.1, np.eye(4))
+    src = open_frames(tmp_path / "f")
+    good, cut = src[0], src[1]
+    assert good.color().shape == (48, 64, 3)
+    data = cut.color_path.read_bytes()
+    cut.color_path.write_bytes(data[: len(data) // 2])
+    assert cv2.imread(str(cut.color_path)) is not None                  # what OpenCV alone would give
+    with pytest.raises(FrameError, match=rf"{cut.color_path.name}: truncated colour image"):
+        cut.color()
+
+
+def test_zero_size_arrays_through_the_api_are_refused(tmp_path):
+    from rgbd_reloc.runtime import Localizer, build_map
+    root = demo_dir()
+    loc = Localizer.from_map(build_map(root / "map", tmp_path / "m", features="sift", global_desc="thumbnail",
+                                       calibrate=False))
+    fr = open_frames(root / "query")[0]
+    empty, nodepth = np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), np.float32)
+    with pytest.raises(InputError, match="colour is 0x0, intrinsics say 320x240"):
+        loc.localize(empty, nodepth, fr.intrinsics)
+    with pytest.raises(InputError, match="intrinsics refused"):
+        loc.localize(empty, nodepth, Intrinsics(0, 0, 1.0, 1.0, 0.0, 0.0))
+    color, _ = fr.rgbd()
+    with pytest.raises(InputError, match="depth must be HxW like the colour"):
+        loc.localize(color, nodepth, fr.intrinsics)
+    loc.close()
+
+
+def test_convert_into_a_file_says_it_is_not_a_folder(tmp_path, capsys):
+    from rgbd_reloc.runtime.cli.frames import main as frames_main
+    target = tmp_path / "file.txt"
+    target.write_text("not a folder\n")
+    for out in (target, target / "below"):
+        assert frames_main(["convert", str(demo_dir() / "query"), str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "file.txt: exists and is not a folder" in err and "Errno" not in err

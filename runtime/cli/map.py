@@ -2,7 +2,7 @@
 
   reloc-map build FRAMES --out MAP [--features xfeat|superpoint|sift|asift|orb] [--global thumbnail|netvlad]
                                    [--keyframe-motion METRES,DEGREES] [--max-features N]
-                                   [--precision fp32|fp16|int8]
+                                   [--precision fp32|fp16|int8] [--local-side auto|full|PIXELS]
   reloc-map calibrate MAP [--frames FRAMES]     the pose reference and gate of a map built before them
   reloc-map verify MAP                          every array against the sha256 in its header
   reloc-map info MAP

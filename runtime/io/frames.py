@@ -95,9 +95,24 @@ def _decoder():
     return _DECODER[0]
 
 
+def _jpeg_truncated(path: Path) -> bool:
+    """Whether a JPEG file lacks its end-of-image marker (FF D9) near its end: libjpeg decodes a cut
+    file into a partly grey image with only a warning on stderr, so the cut is looked for here."""
+    with open(path, "rb") as f:
+        if f.read(2) != b"\xff\xd8":
+            return False                 # not a JPEG (whatever its name): the decoder judges it
+        f.seek(0, 2)
+        size = f.tell()
+        f.seek(max(size - 64, 0))
+        return b"\xff\xd9" not in f.read()
+
+
 def _read_image(path: Path, what: str, flags: int) -> np.ndarray:
     if not Path(path).is_file():
         raise FrameError(f"{path}: {what} image not found")
+    if Path(path).suffix.lower() in (".jpg", ".jpeg") and _jpeg_truncated(path):
+        raise FrameError(f"{path}: truncated {what} image (the JPEG has no end-of-image marker: the file "
+                         "was cut short)")
     img = cv2.imread(str(path), flags)
     if img is None:
         raise FrameError(f"{path}: cannot decode {what} image (corrupt or not an image)")
@@ -390,6 +405,10 @@ class FrameWriter:
         self.intrinsics = intrinsics
         self.depth_scale = float(depth_scale)
         self.color_ext = color_ext if color_ext.startswith(".") else "." + color_ext
+        blocked = next((p for p in (self.root, *self.root.parents) if p.exists() and not p.is_dir()), None)
+        if blocked is not None:
+            raise InputError(f"{blocked}: exists and is not a folder, so no frame directory can be written at "
+                             f"{self.root}; choose another output folder")
         (self.root / "color").mkdir(parents=True, exist_ok=True)
         (self.root / "depth").mkdir(parents=True, exist_ok=True)
         csv_path = self.root / "frames.csv"
