@@ -34,6 +34,7 @@ class IcpConfig:
     # level: the fewest that lost no query on the protocols (BENCHMARKS.md, "Session 7")
     max_points: int = 1200
     keep_after_coarse: int = 2
+    coarse_rounds: int = 3               # the coarse iterations in rounds, halving the hypotheses after each
     search_step: float = 0.15            # metres: translation grid around candidate poses (0: off)
     search_candidates: int = 2           # ... around the first this many candidates
     search_keep: int = 4                 # ... best grid hypotheses (by a quick score) that go to ICP
@@ -562,15 +563,22 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     hyps = [t.T_wc.copy() for t in targets.targets] + [np.asarray(h, np.float64) for h in (extra_hypotheses or [])]
     deadline.check("the depth-only fallback")
     hyps += _grid_hypotheses(levels[0], targets, conf, rng)
-    # coarse level for every hypothesis, keep the best few
-    scored = []
-    for h in hyps:
-        deadline.check("a depth-only hypothesis")
-        T = align(levels[0], targets, h, conf.thresholds[0], conf.iterations[0], conf.huber, conf.noise_weights,
-                  conf.tolerance)
-        ev = evaluate(levels[0], targets, T, conf.thresholds[-1] * 2, _fs(conf))
-        scored.append((ev["fitness"] - ev["violation"], T))
-    scored.sort(key=lambda x: -x[0])
+    # coarse level for every hypothesis, keep the best few; with ``coarse_rounds`` > 1 the coarse
+    # iterations go in rounds, and after each round but the last only the better-scored half goes on
+    scored = [(0.0, np.asarray(h, np.float64)) for h in hyps]
+    rounds = max(int(conf.coarse_rounds), 1)
+    per_round = np.diff(np.linspace(0, conf.iterations[0], rounds + 1).round().astype(int))
+    for r, its in enumerate(per_round):
+        if r:
+            scored = scored[: max(conf.keep_after_coarse, (len(scored) + 1) // 2)]
+        out = []
+        for _, h in scored:
+            deadline.check("a depth-only hypothesis")
+            T = align(levels[0], targets, h, conf.thresholds[0], int(its), conf.huber, conf.noise_weights,
+                      conf.tolerance)
+            ev = evaluate(levels[0], targets, T, conf.thresholds[-1] * 2, _fs(conf))
+            out.append((ev["fitness"] - ev["violation"], T))
+        scored = sorted(out, key=lambda x: -x[0])
     finals = []
     for _, T in scored[: max(conf.keep_after_coarse, 1)]:
         deadline.check("a depth-only refinement")
