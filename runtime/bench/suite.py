@@ -21,7 +21,6 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..core.cpu import cpu_model  # noqa: F401  (re-exported: cli.bench prints it)
 from ..core.errors import FrameError, InputError, RelocError
 from ..core.jsonfile import read_json
 from ..eval.metrics import evaluate

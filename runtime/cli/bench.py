@@ -113,7 +113,8 @@ def cmd_models(a) -> int:
 
 
 def cmd_suite(a) -> int:
-    from ..bench.suite import check_alpha, cpu_model, parse_protocol, read_suite, run_suite, select, suite_table
+    from ..bench.suite import check_alpha, parse_protocol, read_suite, run_suite, select, suite_table
+    from ..core.cpu import cpu_model
     from ..pose.config import POSE_PRESETS
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
     check_alpha(a.alpha)

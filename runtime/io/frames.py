@@ -268,14 +268,6 @@ def _match_times(frame_ts: np.ndarray, pose_ts: np.ndarray) -> np.ndarray:
     hit = np.abs(sp[best] - t) <= POSE_MATCH_S
     out[hit] = order[best[hit]]
     return out
-    order = np.argsort(pose_ts, kind="stable")
-    sp = np.asarray(pose_ts, np.float64)[order]
-    pos = np.searchsorted(sp, frame_ts)
-    for i, (t, k) in enumerate(zip(frame_ts, pos)):
-        best = min((c for c in (k - 1, k) if 0 <= c < len(sp)), key=lambda c: abs(sp[c] - t))
-        if abs(sp[best] - t) <= POSE_MATCH_S:
-            out[i] = order[best]
-    return out
 
 
 def _read_traj(path: Path):

@@ -2,12 +2,11 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
-
-from dataclasses import replace
 
 from ..core.choices import ONNX_FEATURES, PRECISIONS
 from ..core.errors import FrameError, InputError
@@ -34,7 +33,6 @@ class _LocalLists:
     def __init__(self, extractor, intr):
         self.extractor, self.intr = extractor, intr
         self.kp, self.desc, self.scores, self.pts, self.valid, self.offsets = [], [], [], [], [], [0]
-        self.depths = []
 
     def add(self, color, depth, T) -> None:
         feats = self.extractor(color)
@@ -61,19 +59,11 @@ class _LocalLists:
                 "valid": np.concatenate(self.valid).astype(bool)}
 
     def views(self, arrays: dict, small_intr) -> list:
-        """Every keyframe as a ``KeyframeView`` with these features, as the map will store them
-        (float16 descriptors), and the map's small depth."""
-        from ..features.base import Features
-        from ..pose.view import KeyframeView
-        out = []
-        for k in range(len(self.kp)):
-            d = self.desc[k]
-            d = d if d.dtype == np.uint8 else d.astype(np.float16).astype(np.float32)
-            out.append(KeyframeView(str(arrays["names"][k]), np.asarray(arrays["T_wc"][k], np.float64),
-                                    Features(self.kp[k], d, self.scores[k]), self.pts[k].astype(np.float64),
-                                    np.asarray(self.valid[k], bool),
-                                    arrays["depth_small"][k].astype(np.float32) / 1000.0, small_intr))
-        return out
+        """Every keyframe as the pose stage sees it once the map is saved (``pose.view.keyframe_view``
+        of these features with the other ``arrays``: float16 descriptors, the small depth)."""
+        from ..pose.view import keyframe_view
+        rmap = RelocMap(path=Path("."), header={}, **arrays, **self.arrays())
+        return [keyframe_view(rmap, k, small_intr) for k in range(len(self.kp))]
 
 
 def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail", max_features: int = 2000,
