@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rgbd_reloc.runtime.core.log import emitter
 
 
 def _time(fn, runs: int, warmup: int = 3) -> np.ndarray:
@@ -258,9 +259,10 @@ class TorchTwins:
         import torch
         return torch.__version__
 
-    def runners(self, networks, model_path, xfeat_weights=None, checkpoints=None, log=print):
+    def runners(self, networks, model_path, xfeat_weights=None, checkpoints=None, log=None):
         """({network: (TorchRunner, description)}, note or None); ``model_path(net, "fp32")`` is the
         ONNX file whose output names (and, for the global branches, weights) the twin takes."""
+        log = emitter(log, "export")
         try:
             import torch  # noqa: F401
         except ImportError as e:

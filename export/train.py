@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from rgbd_reloc.runtime.core.log import emitter
 from rgbd_reloc.runtime.core.progress import progress
 from rgbd_reloc.runtime.inference.preprocess import prepare
 from rgbd_reloc.runtime.io.frames import open_frames
@@ -201,11 +202,12 @@ def _rng_state() -> dict:
     return {"torch": torch.get_rng_state()}
 
 
-def train_global(frames, out_dir, config: TrainConfig | None = None, *, resume: bool = False, log=print,
+def train_global(frames, out_dir, config: TrainConfig | None = None, *, resume: bool = False, log=None,
                  **changes) -> Path:
     """Train (or resume) a global branch; returns the checkpoint path ``out_dir/checkpoint.pt``.
 
     ``config`` (None: ``TrainConfig()``) with ``changes`` applied field by field."""
+    log = emitter(log, "train")
     c = replace(config or TrainConfig(), **changes)
     for f in ([frames] if isinstance(frames, (str, Path)) else frames):
         open_frames(f)          # a malformed or empty folder is reported before any model is loaded

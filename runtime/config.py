@@ -27,6 +27,7 @@ from .core.choices import (
     check_choice,
 )
 from .core.errors import InputError
+from .core.geometry import parse_pose7, quat_from_R
 from .pose.config import POSE_PRESETS, PoseConfig, pose_preset
 
 # Retrieved keyframes within 10 cm and 10 degrees of a better-ranked one are passed over (scaled
@@ -71,6 +72,9 @@ class LocalizerConfig:
     view_cache: int = VIEW_CACHE             # keyframe views kept between queries
     parallel: bool | None = None             # local features beside retrieval (None: with two or more cores)
     budget_ms: float | None = BUDGET_MS      # per frame; past it no stage starts (None or 0: no budget)
+    # the camera's optical frame in the robot's body frame (base_link), 'tx ty tz qx qy qz qw'; set,
+    # every pose is also reported as the body's (LocalizationResult.body_pose)
+    camera_in_body: tuple[float, ...] | None = None
     pose: PoseConfig = field(default_factory=PoseConfig)
 
     def __post_init__(self):
@@ -101,6 +105,9 @@ class LocalizerConfig:
             if m < 0 or d < 0:
                 raise InputError(f"diversity must be (metres, degrees) >= 0, got {self.diversity!r}")
             set_("diversity", (m, d))
+        if self.camera_in_body is not None:
+            T = parse_pose7(self.camera_in_body, "camera_in_body")
+            set_("camera_in_body", tuple(float(x) for x in (*T[:3, 3], *quat_from_R(T[:3, :3]))))
         if not isinstance(self.pose, PoseConfig):
             raise InputError(f"pose must be a PoseConfig (pose.config.pose_preset(name) gives one), got "
                              f"{type(self.pose).__name__}")

@@ -39,11 +39,13 @@ from .core.budget import BudgetExceeded, Deadline
 from .core.camera import Intrinsics
 from .core.cpu import usable_cores
 from .core.errors import InputError, MismatchError
+from .core.geometry import inv_se3, pose_from_tum
 from .features.base import GlobalDescriptor, LocalExtractor
 from .features.factory import make_global_descriptors, map_local_extractor
 from .inference.onnx_model import resolve_engine
 from .map.format import RelocMap, check_compatible, load_map
 from .pose.config import PoseConfig, scale_factor, scaled
+from .pose.covariance import calibrated, covariance_calibration, in_body, pose_kind, raw_covariance
 from .pose.estimate import estimate_pose
 from .pose.gate import apply_gate, gate_multipliers
 from .pose.icp import DepthQuery
@@ -81,6 +83,12 @@ class LocalizationResult:
     # how the pose was decided beyond the method: the scale of the tolerances, whether the depth
     # refinement was taken and why, the feature pose when the refined one is reported
     decision: dict = field(default_factory=dict)
+    # 6x6 covariance of ``pose`` (ROS order x y z roll pitch yaw, map frame; ``pose.covariance``),
+    # calibrated on the map's own keyframes; None unless ok
+    covariance: np.ndarray | None = None
+    # with ``LocalizerConfig.camera_in_body``: the robot body's pose T_map_body and its covariance
+    body_pose: np.ndarray | None = None
+    body_covariance: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {"ok": self.ok, "status": self.status, "reason": self.reason,
@@ -92,7 +100,16 @@ class LocalizationResult:
                 "query_stats": {k: round(float(v), 4) for k, v in self.query_stats.items()},
                 "decision": {k: (np.asarray(v).round(9).tolist() if isinstance(v, np.ndarray)
                                  else round(v, 5) if isinstance(v, float) else v) for k, v in self.decision.items()},
-                "timings_ms": {k: round(float(v), 2) for k, v in self.timings.items()}}
+                "timings_ms": {k: round(float(v), 2) for k, v in self.timings.items()},
+                **({"covariance": _six_digits(self.covariance)} if self.covariance is not None else {}),
+                **({"body_pose": np.asarray(self.body_pose).round(9).tolist()} if self.body_pose is not None else {}),
+                **({"body_covariance": _six_digits(self.body_covariance)}
+                   if self.body_covariance is not None else {})}
+
+
+def _six_digits(cov) -> list[float]:
+    """A covariance as ROS stores it: 36 numbers, row-major, six significant digits each."""
+    return [float(f"{v:.6g}") for v in np.asarray(cov, np.float64).ravel()]
 
 
 # A query depth whose median exceeds this is not in metres (an RGB-D camera sees a few metres; a
@@ -136,6 +153,12 @@ class Localizer:
         # the gate as the map's own keyframes made it (never looser than the shipped one)
         if self.pose_config.gate == "full":
             self.pose_config = apply_gate(self.pose_config, gate_multipliers(rmap.header))
+        # the covariance's scale and floor per kind of pose as the map's own keyframes made them
+        # (pose.covariance)
+        self.covariance_calibration = covariance_calibration(rmap.header, rmap.median_depth() or
+                                                             self.pose_config.ref_depth)
+        self.T_cam_body = (None if config.camera_in_body is None
+                           else inv_se3(pose_from_tum(config.camera_in_body)))
         diversity = config.diversity
         self.diversity = None if diversity is None else (float(diversity[0]) * self.map_scale, float(diversity[1]))
         # Retrieval reads every keyframe's global descriptors and pose per query: these stay the
@@ -402,13 +425,21 @@ class Localizer:
             tm[f"pose.{k}"] = float(v)
         tm["total"] = (time.perf_counter() - t_all) * 1e3
         ok = bool(est.ok and est.T_wc is not None)
+        cov = body = body_cov = None
+        if ok and est.information is not None:
+            cal = self.covariance_calibration[pose_kind(est.method, est.disagreement)]
+            cov = calibrated(raw_covariance(est.information), cal, est.disagreement)
+        if ok and self.T_cam_body is not None:
+            body = np.asarray(est.T_wc) @ self.T_cam_body
+            body_cov = None if cov is None else in_body(cov, est.T_wc, self.T_cam_body)
         return LocalizationResult(
             ok=ok, status="ok" if ok else "not_localized", reason="" if ok else (est.reason or "rejected"),
             pose=np.asarray(est.T_wc) if ok else None, confidence=float(est.confidence or 0.0),
             inliers=_count(est.inliers), retrieved=[v.name for v in views], timings=tm,
             alpha=a, method=str(getattr(est, "method", "")), num_correspondences=int(
                 getattr(est, "num_correspondences", 0) or 0),
-            retrieval_distances=[float(x) for x in dist], query_stats=stats, decision=_decision(est, conf))
+            retrieval_distances=[float(x) for x in dist], query_stats=stats, decision=_decision(est, conf),
+            covariance=cov, body_pose=body, body_covariance=body_cov)
 
 
 def _decision(est, conf: PoseConfig) -> dict:

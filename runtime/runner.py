@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from .config import LocalizerConfig, localizer_config
 from .core.errors import InputError, RelocError
 from .core.geometry import tum_line
 from .core.jsonfile import read_json
+from .core.log import emitter
 from .core.progress import progress
 from .core.stop import StopFlag
 from .eval.metrics import evaluate
@@ -49,8 +51,8 @@ def _iter_results(path: Path):
 
 
 def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = None, *, viz_dir=None,
-                limit: int | None = None, cache_dir=None, tum_camera: str | None = None, log=print,
-                **changes) -> dict:
+                limit: int | None = None, cache_dir=None, tum_camera: str | None = None, log=None,
+                bag: dict | None = None, **changes) -> dict:
     """Localize every query frame, writing results as they come; returns the summary (with metrics if GT).
 
     ``config`` (None: ``LocalizerConfig()``) with ``changes`` applied field by field
@@ -60,17 +62,28 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
     frames already there and retries those whose record is an error (a frame that could not be
     read or was refused), not those "not localized". ``out_dir`` is created only once the queries,
     the map and the models are known good, and is locked while the run writes it. Ctrl-C stops
-    after the current frame (``summary["stopped"]``); a second one aborts."""
+    after the current frame (``summary["stopped"]``); a second one aborts. ``queries`` and
+    ``map_path`` may be ROS 2 bags (``io.rosbag``, read with the options in ``bag``); a bag read
+    with a body frame gives the camera's place on the robot (``camera_in_body``) where the
+    configuration has none."""
     config = localizer_config(config, **changes)
+    log = emitter(log, "runner")
     if limit is not None and int(limit) < 1:
         raise InputError(f"limit must be at least 1 (or None: every frame), got {limit}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder; choose another --out")
-    src = open_frames(queries, tum_camera=tum_camera)
+    src = open_frames(queries, tum_camera=tum_camera, bag=bag)
+    from_bag = src.root / "bag.json"
+    if config.camera_in_body is None and from_bag.is_file():
+        body = read_json(from_bag, InputError).get("camera_in_body")
+        if body:
+            config = replace(config, camera_in_body=tuple(float(x) for x in body))
+            log(f"the camera in {read_json(from_bag, InputError).get('body_frame')}: {' '.join(body)} (from the bag)")
     mpath = resolve_map(map_path, config.features, config.global_desc, Path(cache_dir or default_cache_dir()),
                         max_features=config.max_features or 2000, threads=config.threads, log=log,
-                        precision=config.precision)
+                        precision=config.precision,
+                        bag=None if bag is None else {**bag, "body_frame": None})   # the map needs the camera's poses only
     t_load = time.perf_counter()
     loc = Localizer.from_map(mpath, config)
     load_ms = (time.perf_counter() - t_load) * 1e3
@@ -80,7 +93,8 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
                 "features": loc.map.header["features"]["backend"], "global": loc.map.header["global"]["type"],
                 "precision": loc.precision, "engine": loc.engine, "alpha": config.alpha, "topk": int(config.topk),
                 "refine": config.pose.refine, "pose": config.pose_name,
-                "diversity": None if diversity is None else [float(x) for x in diversity]}
+                "diversity": None if diversity is None else [float(x) for x in diversity],
+                "camera_in_body": None if config.camera_in_body is None else list(config.camera_in_body)}
     out.mkdir(parents=True, exist_ok=True)
     with _RunLock(out), StopFlag() as stop:
         return _run(loc, src, out, settings, load_ms, limit, viz_dir, stop, log, queries)
@@ -93,6 +107,7 @@ def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, 
         old.setdefault("precision", "fp32")  # run folders from before the precision was recorded
         old.setdefault("engine", "onnxruntime")  # ... and the engine
         old.setdefault("pose", "default")  # ... and the pose configuration
+        old.setdefault("camera_in_body", None)  # ... and the camera's place on the robot
         if old != settings:
             diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
             raise InputError(f"{out}: holds the results of another run ({diff}); choose another --out")
@@ -139,6 +154,11 @@ def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, 
         for r in results:
             if r.get("ok"):
                 f.write(tum_line(r["timestamp"], np.asarray(r["pose"])) + "\n")
+    body = [r for r in results if r.get("ok") and r.get("body_pose") is not None]
+    if body:                            # the robot's poses (camera_in_body), beside the camera's
+        with open(out / "body_poses.txt", "w") as f:
+            for r in body:
+                f.write(tum_line(r["timestamp"], np.asarray(r["body_pose"])) + "\n")
     summary = dict(settings)
     summary.update({"frames": len(results), "localized": sum(bool(r.get("ok")) for r in results),
                     "errors": sum(r.get("status") == "error" for r in results), "map_load_ms": round(load_ms, 1),
@@ -202,6 +222,7 @@ def _summary_records(path: Path, names: list[str]) -> tuple[list[dict], dict]:
         slim[r["name"]] = {"name": r["name"], "timestamp": r.get("timestamp"), "ok": r.get("ok"),
                            "status": r.get("status"), "reason": r.get("reason", ""),
                            "pose": np.asarray(r["pose"], dtype=np.float64) if r.get("ok") else None,
+                           "body_pose": r.get("body_pose") if r.get("ok") else None,
                            "retrieved": list(r.get("retrieved", []))[:5], "timings_ms": r.get("timings_ms", {})}
     results = [slim[n] for n in names if n in slim]
     for r in results:

@@ -81,12 +81,12 @@ def test_no_runtime_source_imports_torch_or_the_export_side():
 
 
 # The runtime's layers, bottom first (DESIGN.md "Layout", docs/INTERFACES.md): a module may import
-# from its own layer and the ones before it, never from a later one. device/, bench/ and cli/ are
+# from its own layer and the ones before it, never from a later one. device/, ros/, bench/ and cli/ are
 # leaves: nothing before them imports them. runtime/__init__.py (the public API) may import any
 # layer but the leaves.
 LAYERS = ("core", "io", "inference", "features", "map", "retrieval", "pose", "config", "mapping", "localizer",
-          "eval", "runner", "device", "bench", "cli")
-LEAVES = ("device", "bench", "cli")
+          "eval", "runner", "device", "ros", "bench", "cli")
+LEAVES = ("device", "ros", "bench", "cli")
 
 
 def _runtime_imports(path, root):

@@ -22,6 +22,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from rgbd_reloc.runtime.core.log import emitter
 from rgbd_reloc.runtime.io.frames import FrameWriter, open_frames
 
 from .noise import DepthNoise
@@ -124,13 +125,14 @@ def _protocol(scale: SuiteScale, walk: str, conf: SceneConfig) -> dict:
 
 
 def render_suite(out, size: str = "full", seed: int = SUITE_SEED, scales=None, walks=QUERY_KINDS,
-                 tum="auto", progress=None, log=print) -> dict:
+                 tum="auto", progress=None, log=None) -> dict:
     """Render the suite into ``out`` and write ``out/suite.json``; returns its content.
 
     ``scales``: names of ``SCALES`` (None: all); ``walks``: query kinds; ``tum``: "auto" (the
     sample in ../shared when it is there), None (none) or a TUM folder. A suite.json already there
     for the same size and seed keeps its other protocols.
     """
+    log = emitter(log, "synth")
     if size not in SIZES:
         raise ValueError(f"unknown suite size {size!r}; one of {', '.join(SIZES)}")
     by_name = {s.name: s for s in SCALES}

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.log import emitter
+
 STAGE_ORDER = ("decode", "global_rgb", "global_depth", "retrieval", "local_features", "views", "pose_prep",
                "local_features_wait", "pose", "total")
 
@@ -218,10 +220,11 @@ def _merge_rounds(parts: list[dict]) -> dict:
     return row
 
 
-def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, log=print,
+def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, log=None,
                 rounds: int = 1) -> list[dict]:
     """Run each configuration in child processes, ``rounds`` times interleaved (module doc);
     ``map_for[(features, precision)]`` (or ``map_for[features]``) is the map folder to use."""
+    log = emitter(log, "bench")
     rounds = max(int(rounds), 1)
     parts: list[list[dict]] = [[] for _ in configs]
     for rnd in range(rounds):

@@ -40,6 +40,7 @@ import numpy as np
 
 from ..core.choices import PRECISIONS
 from ..core.errors import InputError, ModelError
+from ..core.log import emitter
 
 NETWORKS = ("xfeat", "global-rgb", "global-depth")
 
@@ -129,9 +130,10 @@ def _twin_side(twins, networks, model_path, xfeat_weights, checkpoints, log):
 
 
 def build_variants(frames, networks=NETWORKS, precisions=PRECISIONS, threads=(1, 2), backends=VARIANT_BACKENDS,
-                   max_features: int = 2000, xfeat_weights=None, checkpoints=None, opencv=OPENCV, log=print,
+                   max_features: int = 2000, xfeat_weights=None, checkpoints=None, opencv=OPENCV, log=None,
                    twins=None):
     """(variants, context): the callables to time and what the report needs besides times."""
+    log = emitter(log, "bench")
     from ..features.local_onnx import OnnxLocalExtractor
     from ..features.opencv import make_opencv_extractor
     from ..inference.onnx_model import OnnxModel, default_model_path
@@ -205,9 +207,10 @@ def build_variants(frames, networks=NETWORKS, precisions=PRECISIONS, threads=(1,
 
 
 def measure(variants: list[Variant], nframes: int, runs: int, threads, set_threads, warmup: int = 3,
-            gap_ms: float = 5.0, log=print) -> dict[str, list[float]]:
+            gap_ms: float = 5.0, log=None) -> dict[str, list[float]]:
     """Interleaved timing: ``warmup`` + ``runs`` rounds; in each, every variant once on frame
     ``round % nframes``, grouped by thread count, the order within a group rotating each round."""
+    log = emitter(log, "bench")
     groups = {t: [v for v in variants if v.threads == t] for t in threads}
     times: dict[str, list[float]] = {v.key: [] for v in variants}
     gap = max(0.0, gap_ms) / 1e3
@@ -364,9 +367,10 @@ def compute_ratios(rows: list[dict], threads) -> list[dict]:
 def bench_models(queries, networks=NETWORKS, precisions=PRECISIONS, threads="1,0", backends=VARIANT_BACKENDS,
                  runs: int = 30, limit: int = 10, max_features: int = 2000, warmup: int = 3, gap_ms: float = 5.0,
                  xfeat_weights=None, checkpoints=None, opencv=OPENCV, profile: bool | str = "auto",
-                 command: str | None = None, log=print, twins=None) -> dict:
+                 command: str | None = None, log=None, twins=None) -> dict:
     """Measure everything (see the module doc); returns the JSON-able result. ``twins``: the export
     side's eager twins (None: no torch rows)."""
+    log = emitter(log, "bench")
     threads = resolve_threads(threads)
     for b in backends:
         if b not in VARIANT_BACKENDS:

@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 
+from ..core.log import emitter
 from ..retrieval.fusion import fused_distances, topk
 from ..retrieval.index import FusedIndex, have_faiss
 
@@ -73,11 +74,12 @@ FLOAT16_ABOVE_BYTES = 6 << 30
 
 def bench_scale(sizes=(1000, 10_000, 100_000, 1_000_000), dim=512, queries: int = 100, k: int = 5,
                 alpha: float = 0.5, backends=("numpy", "faiss-flat", "faiss-ivf", "faiss-hnsw"),
-                hnsw_max: int = 1_000_000, seed: int = 0, threads: int | None = None, log=print,
+                hnsw_max: int = 1_000_000, seed: int = 0, threads: int | None = None, log=None,
                 ivf_settings=None) -> list[dict]:
     """One row per (size, backend): build s, query ms median/p90 (one query at a time), memory, recall@k.
     ``dim``: one descriptor size for both branches or an (rgb, depth) pair. ``ivf_settings``: (lists
     probed, candidates re-ranked) pairs, one row each for the IVF backends (None: their defaults)."""
+    log = emitter(log, "bench")
     rows = []
     dims = _dims(dim)
     for n in sizes:

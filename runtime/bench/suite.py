@@ -23,7 +23,8 @@ from pathlib import Path
 
 from ..core.errors import FrameError, InputError, RelocError
 from ..core.jsonfile import read_json
-from ..eval.metrics import evaluate
+from ..core.log import emitter
+from ..eval.metrics import covariance_coverage, evaluate
 from ..io.frames import open_frames
 
 SUITE_FORMAT = "rgbd-reloc-suite/1"
@@ -128,12 +129,13 @@ def run_dir_name(config: str, alpha) -> str:
 
 
 def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"), alpha="0.5",
-              cache_dir=None, threads: int | None = None, limit: int | None = None, log=print) -> list[dict]:
+              cache_dir=None, threads: int | None = None, limit: int | None = None, log=None) -> list[dict]:
     """Run each configuration on each protocol; one row per (protocol, configuration).
 
     A protocol that cannot run (a missing folder, a map that cannot be built) gives rows with its
     ``error`` and the suite goes on with the next.
     """
+    log = emitter(log, "bench")
     from ..mapping.cache import default_cache_dir, resolve_map
     from ..runner import run_queries
     cache = Path(cache_dir) if cache_dir else default_cache_dir()
@@ -163,9 +165,17 @@ def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"
                         "precision": m.get("precision_5cm_5deg"), "reported": m.get("reported"),
                         "median_rot_deg": m.get("median_rotation_deg"),
                         "median_trans_cm": m.get("median_translation_cm")})
+            gt = {f.name: f.pose for f in open_frames(p.query) if f.pose is not None}
+            cov = covariance_coverage(read_results(run), gt)
+            row.update({"covariance_poses": cov["poses"], "inside_95_position": cov["position"],
+                        "inside_95_rotation": cov["rotation"]})
             if p.trusted is not None:
                 t = trusted_metrics(run, p.query, p.trusted)
-                row.update({"trusted_queries": t["queries"], "trusted_full": t["success_5cm_5deg"]})
+                keep = read_trusted(p.trusted)
+                tc = covariance_coverage(read_results(run), {f.name: f.pose for f in open_frames(p.query)
+                                                            if f.index in keep and f.pose is not None})
+                row.update({"trusted_queries": t["queries"], "trusted_full": t["success_5cm_5deg"],
+                            "trusted_inside_95_position": tc["position"]})
             rows.append(row)
     return rows
 
@@ -182,9 +192,10 @@ def _deg(v) -> str:
 
 def suite_table(rows: list[dict], configs) -> str:
     """One markdown row per protocol; for each configuration full success, precision, reported,
-    median rotation error, and the trusted queries' full success where any protocol has them."""
+    median rotation error, the share of reported positions inside their covariance's 95 % ellipsoid
+    (``metrics.covariance_coverage``), and the trusted queries' full success where any protocol has them."""
     trusted = any("trusted_full" in r for r in rows)
-    cols = ["full", "precision", "reported", "med rot deg"] + (["trusted full"] if trusted else [])
+    cols = ["full", "precision", "reported", "med rot deg", "inside 95 %"] + (["trusted full"] if trusted else [])
     head = ["protocol", "n"] + [f"{c} {k}" for c in configs for k in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     by = {}
@@ -199,7 +210,7 @@ def suite_table(rows: list[dict], configs) -> str:
                 cells += ["error"] + ["-"] * (len(cols) - 1)
                 continue
             cells += [_pct(r.get("full")), _pct(r.get("precision")), _pct(r.get("reported")),
-                      _deg(r.get("median_rot_deg"))]
+                      _deg(r.get("median_rot_deg")), _pct(r.get("inside_95_position"))]
             if trusted:
                 cells.append(f"{_pct(r['trusted_full'])} of {r['trusted_queries']}" if "trusted_full" in r else "-")
         lines.append("| " + " | ".join(cells) + " |")

@@ -6,6 +6,10 @@
   reloc-frames select SRC DST --every N --range A:B
                                      a native folder listing some of SRC's frames (images referenced, not
                                      copied): to split one sequence into a map and queries
+  reloc-frames to-bag SRC BAG        a ROS 2 bag (rosbag2, sqlite3 or mcap) of SRC's frames: colour, depth,
+                                     camera info and the poses as /tf (needs the ros extra)
+
+Wherever a frame directory is read, a ROS 2 bag folder may stand instead (docs/ros.md).
 """
 from __future__ import annotations
 
@@ -17,11 +21,11 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.progress import progress
 from ..io.frames import convert, open_frames
-from .options import positive_int, run_cli
+from .options import positive_int, run_cli, source_kwargs, source_options
 
 
 def cmd_info(a) -> int:
-    src = open_frames(a.dir, tum_camera=a.tum_camera)
+    src = open_frames(a.dir, **source_kwargs(a))
     intr = src.intrinsics
     n = len(src)
     step = max(1, n // a.sample) if n else 1
@@ -43,7 +47,7 @@ def cmd_info(a) -> int:
 
 
 def cmd_convert(a) -> int:
-    out = convert(a.src, a.dst, tum_camera=a.tum_camera, progress=lambda it: progress(it, desc="convert"))
+    out = convert(a.src, a.dst, progress=lambda it: progress(it, desc="convert"), **source_kwargs(a))
     print(f"wrote {len(out)} frames to {out.root} (native, depth scale {out.depth_scale:g})")
     return 0
 
@@ -64,9 +68,19 @@ def cmd_select(a) -> int:
         stop_i = int(stop) if stop else None
     except ValueError:
         raise InputError(f"--range must be A:B (frame positions, either may be left out), got {a.range!r}") from None
-    out = select(a.src, a.dst, every=a.every, start=start_i, stop=stop_i, tum_camera=a.tum_camera)
+    out = select(a.src, a.dst, every=a.every, start=start_i, stop=stop_i, **source_kwargs(a))
     posed = sum(f.pose is not None for f in out)
     print(f"wrote {out.root}: {len(out)} frames ({posed} posed), images referenced in {a.src}")
+    return 0
+
+
+def cmd_to_bag(a) -> int:
+    from ..core.geometry import parse_pose7
+    from ..ros.bag import write_frames_bag
+    T_bc = parse_pose7(a.camera_in_body, "--camera-in-body") if a.camera_in_body else None
+    n = write_frames_bag(open_frames(a.src, **source_kwargs(a)), a.bag, storage=a.storage, T_body_camera=T_bc,
+                         progress=progress)
+    print(f"wrote {a.bag}: {n} frames ({a.storage})")
     return 0
 
 
@@ -74,25 +88,31 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="reloc-frames", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    tum = dict(default=None, choices=["fr1", "fr2", "fr3"],
-               help="TUM layout without intrinsics.json: the published freiburg camera (default: from the folder name)")
-    p = sub.add_parser("info", help="describe a frame directory")
+    p = sub.add_parser("info", help="describe a frame directory", parents=[source_options()])
     p.add_argument("dir")
-    p.add_argument("--tum-camera", **tum)
     p.add_argument("--sample", type=int, default=50, help="frames sampled for the valid-depth share (default 50)")
     p.set_defaults(fn=cmd_info)
-    p = sub.add_parser("convert", help="write any readable frame directory as a native one")
+    p = sub.add_parser("convert", help="write any readable frame directory as a native one",
+                       parents=[source_options()])
     p.add_argument("src")
     p.add_argument("dst")
-    p.add_argument("--tum-camera", **tum)
     p.set_defaults(fn=cmd_convert)
-    p = sub.add_parser("select", help="a native folder listing some frames of another (images referenced)")
+    p = sub.add_parser("select", help="a native folder listing some frames of another (images referenced)",
+                       parents=[source_options()])
     p.add_argument("src")
     p.add_argument("dst")
     p.add_argument("--every", type=positive_int, default=1, help="every N-th frame (default 1)")
     p.add_argument("--range", default=":", metavar="A:B", help="frame positions A to B-1 (default all)")
-    p.add_argument("--tum-camera", **tum)
     p.set_defaults(fn=cmd_select)
+    p = sub.add_parser("to-bag", help="write frames as a ROS 2 bag (colour, depth, camera info, /tf)",
+                       parents=[source_options()])
+    p.add_argument("src")
+    p.add_argument("bag", help="the bag folder to write (must not exist)")
+    p.add_argument("--storage", choices=["sqlite3", "mcap"], default="sqlite3", help="rosbag2 storage (default sqlite3)")
+    p.add_argument("--camera-in-body", default=None, metavar="'TX TY TZ QX QY QZ QW'",
+                   help="the camera's optical frame in base_link: the poses go on /tf as map -> base_link and the "
+                        "camera's place on /tf_static (default: map -> camera on /tf)")
+    p.set_defaults(fn=cmd_to_bag)
     p = sub.add_parser("illuminate", help="illumination-modified copy: colour changed, depth and poses untouched")
     p.add_argument("src")
     p.add_argument("dst")

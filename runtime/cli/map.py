@@ -5,10 +5,12 @@
                                    [--precision fp32|fp16|int8] [--local-side auto|full|PIXELS]
   reloc-map calibrate MAP [--frames FRAMES]     the pose reference and gate of a map built before them
   reloc-map verify MAP                          every array against the sha256 in its header
-  reloc-map info MAP
+  reloc-map info MAP                            extent, keyframes, points, size, calibrations
+  reloc-map export MAP [--ply CLOUD.ply] [--tum POSES.txt] [--voxel METRES]
+                                                a coloured point cloud (binary PLY) and the keyframe poses
 
-FRAMES is any readable frame directory (native, TUM RGB-D, 7-Scenes) whose frames carry
-camera-to-world poses. The map folder holds the global descriptors (RGB and depth), the local
+FRAMES is any readable frame directory (native, TUM RGB-D, 7-Scenes) or ROS 2 bag (poses from
+/tf: --pose-frames) whose frames carry camera-to-world poses. The map folder holds the global descriptors (RGB and depth), the local
 features and their world-frame 3D points of every keyframe, the auto-alpha calibration and the pose
 reference (which camera the poses are: `reloc-map calibrate MAP` for a map built before it).
 --precision picks the shipped ONNX variants (models/<stem>.<precision>.onnx) the map is built with;
@@ -28,7 +30,13 @@ from ..features.factory import default_features, default_global
 from ..io.frames import open_frames
 from ..map.format import load_map, read_header, verify_checksums, write_header
 from ..mapping.build import build_map
-from .options import models_options, positive_int, run_cli, tum_options
+from .options import (
+    models_options,
+    positive_int,
+    run_cli,
+    source_kwargs,
+    source_options,
+)
 
 
 def parse_motion(text: str | None):
@@ -58,11 +66,11 @@ def _side(text: str):
 def cmd_build(a) -> int:
     features = a.features or default_features()
     gkind = a.global_desc or default_global()
-    frames = open_frames(a.frames, tum_camera=a.tum_camera)
+    frames = open_frames(a.frames, **source_kwargs(a))
     out = build_map(frames, a.out, features=features, global_desc=gkind, max_features=a.max_features,
                     keyframe_motion=a.keyframe_motion, calibrate=not a.no_calibrate, calib_frames=a.calib_frames,
                     seed=a.seed, threads=a.threads, skip_unposed=a.skip_unposed, progress=progress,
-                    log=lambda m: print(m, file=sys.stderr), precision=a.precision,
+                    precision=a.precision,
                     max_side=a.local_side)
     m = load_map(out)
     print(f"wrote {out}: {len(m)} keyframes, features {features}, global {gkind}, models {a.precision}, "
@@ -113,10 +121,22 @@ def describe(m) -> str:
                          f"chosen {g['chosen']['correct']} / {g['chosen']['wrong']}")
     else:
         lines.append(f"  gate            shipped{' (' + gate['reason'] + ')' if gate.get('reason') else ' (not calibrated)'}")
+    cov = h.get("pose_covariance") or {}
+    for kind, c in (cov.get("kinds") or {}).items():
+        if c.get("calibrated"):
+            lines.append(f"  covariance {kind:<8} scale {c['scale']:.3g}, floor {np.sqrt(c['floor_m2']) * 100:.2f} cm / "
+                         f"{np.degrees(np.sqrt(c['floor_rad2'])):.2f} deg: {c['held_out_poses']} held-out poses, "
+                         f"{100 * c['inside_95_position']:.0f} % of positions inside the 95 % ellipsoid")
+        else:
+            lines.append(f"  covariance {kind:<8} shipped ({c.get('reason', 'not calibrated')})")
+    if not cov.get("kinds"):
+        lines.append(f"  covariance      shipped{' (' + cov['reason'] + ')' if cov.get('reason') else ' (not calibrated)'}")
     med = (h.get("scene") or {}).get("median_depth")
     lines.append(f"  median depth    {med:.2f} m" if med else "  median depth    not recorded")
     t = np.asarray(m.T_wc)[:, :3, 3]
-    lines.append(f"  extent          {np.ptp(t, axis=0).round(2).tolist()} m")
+    lines.append(f"  extent          {np.ptp(t, axis=0).round(2).tolist()} m (keyframe centres; x, y, z from "
+                 f"{t.min(0).round(2).tolist()} to {t.max(0).round(2).tolist()})")
+    lines.append(f"  points          {int(np.count_nonzero(np.asarray(m.valid)))} keypoints with a 3D point")
     size = sum(p.stat().st_size for p in Path(m.path).iterdir())
     lines.append(f"  size on disk    {size / 1e6:.1f} MB")
     return "\n".join(lines)
@@ -128,7 +148,7 @@ def cmd_calibrate(a) -> int:
     from ..mapping.calibrate import calibrate
     m = load_map(a.map)
     src_path = a.frames or m.header["source"]["path"]
-    src = open_frames(src_path, tum_camera=a.tum_camera)
+    src = open_frames(src_path, **source_kwargs(a))
     byname = {f.name: f for f in src}
     missing = [str(n) for n in m.names if str(n) not in byname]
     if missing:
@@ -163,12 +183,27 @@ def cmd_info(a) -> int:
     return 0
 
 
+def cmd_export(a) -> int:
+    from ..map.export import map_cloud, write_keyframe_poses, write_ply
+    if not a.ply and not a.tum:
+        raise FrameError("reloc-map export: give --ply and/or --tum")
+    m = load_map(a.map)
+    if a.ply:
+        P, C = map_cloud(m, voxel=a.voxel, progress=progress)
+        write_ply(a.ply, P, C)
+        print(f"wrote {a.ply}: {len(P)} points (map frame, metres)")
+    if a.tum:
+        write_keyframe_poses(m, a.tum)
+        print(f"wrote {a.tum}: {len(m)} keyframe poses (TUM, camera-to-world)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="reloc-map", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("build", help="build a map folder from posed frames",
-                       parents=[models_options(precision_default="fp32"), tum_options()])
+                       parents=[models_options(precision_default="fp32"), source_options()])
     p.add_argument("frames", help="frame directory with poses (native, TUM RGB-D or 7-Scenes)")
     p.add_argument("--out", required=True, type=Path, help="map folder to write (replaced if it is a map)")
     p.add_argument("--max-features", type=int, default=2000, help="keypoints per keyframe (default 2000)")
@@ -185,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the calibration's random choices (default 0)")
     p.set_defaults(fn=cmd_build)
     p = sub.add_parser("calibrate", help="calibrate an existing map's pose reference and gate on its own keyframes",
-                       parents=[tum_options()])
+                       parents=[source_options()])
     p.add_argument("map", type=Path)
     p.add_argument("--frames", default=None, help="the frames it was built from (default: the header's source path)")
     p.add_argument("--seed", type=int, default=0)
@@ -196,6 +231,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="describe a map folder")
     p.add_argument("map", type=Path)
     p.set_defaults(fn=cmd_info)
+    p = sub.add_parser("export", help="a map's point cloud (PLY) and keyframe poses (TUM)")
+    p.add_argument("map", type=Path)
+    p.add_argument("--ply", type=Path, default=None, help="write the coloured point cloud here (binary PLY)")
+    p.add_argument("--tum", type=Path, default=None, help="write the keyframes' poses here (TUM trajectory)")
+    p.add_argument("--voxel", type=float, default=None, metavar="METRES",
+                   help="the cloud's voxel grid edge (default: 0.5 %% of the map's median depth)")
+    p.set_defaults(fn=cmd_export)
     return ap
 
 

@@ -15,7 +15,13 @@ from pathlib import Path
 from typing import Callable
 
 from ..config import BUDGET_MS, DIVERSITY, LocalizerConfig, parse_alpha
-from ..core.choices import ENGINES, GLOBAL_KINDS, LOCAL_FEATURES, PRECISIONS, REFINEMENTS
+from ..core.choices import (
+    ENGINES,
+    GLOBAL_KINDS,
+    LOCAL_FEATURES,
+    PRECISIONS,
+    REFINEMENTS,
+)
 from ..core.errors import InputError, RelocError
 from ..pose.config import POSE_PRESETS
 
@@ -70,7 +76,20 @@ def localizer_options() -> argparse.ArgumentParser:
                         "depth-only fallback, a gate of the inlier count alone; for comparison)")
     p.add_argument("--refine", choices=["none"] + [r for r in REFINEMENTS if r], default=None,
                    help="pose refinement after RANSAC (default: the pose stage's)")
+    p.add_argument("--camera-in-body", type=_pose7, default=None, metavar="'TX TY TZ QX QY QZ QW'",
+                   help="the camera's optical frame in the robot's base_link (REP 103/105): each pose is also "
+                        "reported as the robot's (results.jsonl body_pose, body_poses.txt, ROS base pose)")
     return p
+
+
+def _pose7(text: str):
+    from ..core.errors import InputError
+    from ..core.geometry import parse_pose7, quat_from_R
+    try:
+        T = parse_pose7(text, "--camera-in-body")
+    except InputError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return tuple(float(x) for x in (*T[:3, 3], *quat_from_R(T[:3, :3])))
 
 
 def cache_options() -> argparse.ArgumentParser:
@@ -82,17 +101,38 @@ def cache_options() -> argparse.ArgumentParser:
     return p
 
 
-def tum_options() -> argparse.ArgumentParser:
-    """--tum-camera: intrinsics of a TUM RGB-D folder without intrinsics.json."""
+def source_options() -> argparse.ArgumentParser:
+    """How a frame source is read: --tum-camera (a TUM RGB-D folder without intrinsics.json) and
+    the ROS 2 bag flags (topics, the frames of the poses in /tf)."""
     p = _parent()
     p.add_argument("--tum-camera", choices=["fr1", "fr2", "fr3"], default=None,
                    help="TUM folders without intrinsics.json: the published freiburg camera")
+    g = p.add_argument_group("ROS 2 bags (a rosbag2 folder in place of a frame directory)")
+    g.add_argument("--color-topic", default=None, help="colour sensor_msgs/Image topic (default: the bag's one "
+                                                       "image topic not named depth)")
+    g.add_argument("--depth-topic", default=None, help="depth image topic, registered to the colour (default: the "
+                                                       "one named depth)")
+    g.add_argument("--info-topic", default=None, help="the colour's sensor_msgs/CameraInfo topic (default: the one "
+                                                      "beside the colour topic)")
+    g.add_argument("--pose-frames", default="map", metavar="WORLD[:BODY]",
+                   help="poses from /tf: the camera's optical frame in WORLD at each frame's stamp (default map); "
+                        "with BODY (e.g. map:base_link) the camera's place on BODY from /tf_static is also kept, "
+                        "and reloc-run reports BODY's pose")
     return p
+
+
+def source_kwargs(a: argparse.Namespace) -> dict:
+    """``open_frames`` keyword arguments of parsed ``source_options`` flags."""
+    world, _, body = str(getattr(a, "pose_frames", "map") or "map").partition(":")
+    bag = {"color_topic": getattr(a, "color_topic", None), "depth_topic": getattr(a, "depth_topic", None),
+           "info_topic": getattr(a, "info_topic", None), "world_frame": world or "map", "body_frame": body or None}
+    return {"tum_camera": getattr(a, "tum_camera", None), "bag": bag}
 
 
 def config_from_args(a: argparse.Namespace) -> LocalizerConfig:
     """The ``LocalizerConfig`` of parsed flags (those a parser does not have keep their defaults)."""
-    keys = ("features", "global_desc", "precision", "threads", "engine", "alpha", "topk", "diversity", "budget_ms")
+    keys = ("features", "global_desc", "precision", "threads", "engine", "alpha", "topk", "diversity", "budget_ms",
+            "camera_in_body")
     conf = LocalizerConfig(**{k: getattr(a, k) for k in keys if hasattr(a, k)})
     changes = {}
     if getattr(a, "pose", None) is not None:
@@ -104,7 +144,10 @@ def config_from_args(a: argparse.Namespace) -> LocalizerConfig:
 
 def run_cli(prog: str, fn: Callable[[], int]) -> int:
     """``fn()``, with a ``RelocError`` or ``OSError`` reported as ``prog: error: ...`` and exit 2, and
-    argparse's exits returned as codes (``main(argv)`` returns, so that it can be called and tested)."""
+    argparse's exits returned as codes (``main(argv)`` returns, so that it can be called and tested).
+    The library's log messages (``core.log``) are printed to stderr meanwhile."""
+    from ..core.log import cli_logging
+    cli_logging()
     try:
         return int(fn() or 0)
     except SystemExit as e:                  # argparse: --help (0) or a flag it refused (2, already said)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Intrinsics
-from .errors import FrameError
+from .errors import FrameError, InputError
 
 
 def backproject_depth(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
@@ -153,6 +153,18 @@ def pose_from_tum(vals) -> np.ndarray:
     """4x4 T_wc of 'tx ty tz qx qy qz qw'."""
     v = np.asarray(vals, dtype=np.float64)
     return se3(R_from_quat(v[3:7]), v[:3])
+
+
+def parse_pose7(value, what: str = "pose") -> np.ndarray:
+    """'tx ty tz qx qy qz qw' (a string, spaces or commas, or 7 numbers) -> 4x4; ``InputError``
+    naming ``what`` otherwise."""
+    try:
+        vals = [float(v) for v in (value.replace(",", " ").split() if isinstance(value, str) else value)]
+    except (TypeError, ValueError):
+        vals = []
+    if len(vals) != 7 or not np.all(np.isfinite(vals)) or np.linalg.norm(vals[3:]) < 1e-9:
+        raise InputError(f"{what}: expected 'tx ty tz qx qy qz qw', got {value!r}")
+    return pose_from_tum(vals)
 
 
 def tum_line(timestamp: float, T: np.ndarray) -> str:

@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import signal
-import sys
 import threading
+
+from .log import get_logger
 
 
 class StopFlag:
@@ -20,7 +21,7 @@ class StopFlag:
         if self.set:
             raise KeyboardInterrupt
         self.set = True
-        print("\nstopping after the current frame (Ctrl-C again to abort)", file=sys.stderr)
+        get_logger("stop").warning("stopping after the current frame (Ctrl-C again to abort)")
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():

@@ -24,6 +24,7 @@ import numpy as np
 from ..config import LocalizerConfig, localizer_config
 from ..core.errors import DeviceError, RelocError
 from ..core.geometry import tum_line
+from ..core.log import emitter
 from .oak import OakConfig
 
 LIVE_FORMAT = "rgbd-reloc-live/1"
@@ -69,7 +70,7 @@ def run_live(map_path, config: LocalizerConfig | None = None, out_dir=None, reco
     from ..io.frames import FrameWriter
     from .recorder import check_out_dir, open_stream
     out = out or sys.stdout
-    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    log = emitter(None, "live")
     conf = conf or OakConfig(queue_size=1)   # localizing is slower than the camera: always the newest frame
     config = localizer_config(config, **changes)
     n = n_ok = 0

@@ -1,7 +1,6 @@
 """Recording an OAK camera (or a replayed frame directory) into a native frame directory."""
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -9,10 +8,19 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import DeviceError
+from ..core.log import get_logger
 from ..core.progress import progress
 from ..core.stop import StopFlag
 from ..io.frames import FrameWriter
-from .oak import OakCamera, OakConfig, describe_device, dropped_between, import_depthai, replay_frames, require_device
+from .oak import (
+    OakCamera,
+    OakConfig,
+    describe_device,
+    dropped_between,
+    import_depthai,
+    replay_frames,
+    require_device,
+)
 
 
 def _unix_minus_dai_clock(dai) -> float:
@@ -103,7 +111,7 @@ def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None
                         if writer is None:
                             if "alignment_warning" in fr.extra:
                                 info["alignment_warning"] = fr.extra["alignment_warning"]
-                                print(f"reloc-record: warning: {fr.extra['alignment_warning']}", file=sys.stderr)
+                                get_logger("device").warning(f"reloc-record: warning: {fr.extra['alignment_warning']}")
                             writer = _open_writer(out_dir, fr, info, conf, stream, color_ext, append)
                         dropped += dropped_between(last_seq, fr.sequence)
                         last_seq = fr.sequence
@@ -120,9 +128,9 @@ def record(out_dir, conf: OakConfig = OakConfig(), max_frames: int | None = None
                 writer.close()
     n = 0 if writer is None else writer.count
     dt = time.monotonic() - t0
-    print(f"wrote {n} frames to {out_dir} in {dt:.1f} s ({n / dt if dt > 0 else 0:.1f} frames/s"
-          + (f", {dropped} dropped: the disk or the host was slower than the camera" if dropped else "") + ")"
-          + (" (stopped by Ctrl-C)" if stop.set else ""), file=sys.stderr)
+    get_logger("device").info(f"wrote {n} frames to {out_dir} in {dt:.1f} s ({n / dt if dt > 0 else 0:.1f} frames/s"
+                              + (f", {dropped} dropped: the disk or the host was slower than the camera"
+                                 if dropped else "") + ")" + (" (stopped by Ctrl-C)" if stop.set else ""))
     if writer is None:
         raise DeviceError("no frame was recorded")
     return out_dir
@@ -138,15 +146,13 @@ def _open_writer(out_dir: Path, fr, info: dict, conf: OakConfig, stream, color_e
 
 
 def parse_pose7(text: str):
-    """'tx ty tz qx qy qz qw' (spaces or commas) -> 4x4."""
-    from ..core.geometry import pose_from_tum
+    """'tx ty tz qx qy qz qw' (spaces or commas) -> 4x4 (``DeviceError`` otherwise)."""
+    from ..core.errors import InputError
+    from ..core.geometry import parse_pose7 as parse
     try:
-        vals = [float(v) for v in text.replace(",", " ").split()]
-    except ValueError:
-        vals = []
-    if len(vals) != 7 or np.linalg.norm(vals[3:]) < 1e-9:
-        raise DeviceError(f"--camera-in-body: expected 'tx ty tz qx qy qz qw', got {text!r}")
-    return pose_from_tum(vals)
+        return parse(text, "--camera-in-body")
+    except InputError as e:
+        raise DeviceError(str(e)) from None
 
 
 def attach_poses(frames_dir, trajectory, time_offset: float = 0.0, T_body_camera=None,

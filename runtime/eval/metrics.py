@@ -5,6 +5,9 @@ same at 10 cm / 10 deg, median translation (cm) and rotation (deg) errors over a
 query without pose counted as infinite, retrieval recall@1 and @5 (a retrieved keyframe is right
 within 30 cm and 30 deg of the query's true pose), the precision of the reported poses (share of
 them within 5 cm / 5 deg) and the share of queries reported as localized.
+
+``covariance_coverage``: how well the reported covariances describe the errors, the share of
+reported poses whose position (and rotation) error lies inside the 95 % ellipsoid of its covariance.
 """
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ import math
 import numpy as np
 
 from ..core.geometry import rotation_error_deg, translation_error
+from ..pose.covariance import CHI2_3_95
 
 RETRIEVAL_T, RETRIEVAL_R = 0.30, 30.0
 
@@ -107,3 +111,26 @@ def format_table(metrics: dict | list[tuple[str, dict]], markdown: bool = True) 
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in body]
     return "\n".join(lines)
+
+
+def covariance_coverage(records: list[dict], ground_truth: dict) -> dict:
+    """``{"poses", "position", "rotation"}``: of the reported poses with a covariance and a ground
+    truth (``name -> T_wc``), how many, and the shares whose position error (map frame) and rotation
+    error (rotation vector of R_est R_gt^T) lie inside the 95 % ellipsoid of their covariance
+    (``e^T S^-1 e <= CHI2_3_95``); a wrong pose reported as localized counts as outside when its
+    ellipsoid does not reach the truth. NaN shares when there is no such pose."""
+    import cv2
+    inside_p, inside_r = [], []
+    for r in records:
+        T_gt = ground_truth.get(r.get("name"))
+        if not r.get("ok") or r.get("covariance") is None or T_gt is None:
+            continue
+        T = np.asarray(r["pose"], np.float64)
+        S = np.asarray(r["covariance"], np.float64).reshape(6, 6)
+        e = T[:3, 3] - np.asarray(T_gt)[:3, 3]
+        w = cv2.Rodrigues(T[:3, :3] @ np.asarray(T_gt)[:3, :3].T)[0].ravel()
+        inside_p.append(float(e @ np.linalg.solve(S[:3, :3], e)) <= CHI2_3_95)
+        inside_r.append(float(w @ np.linalg.solve(S[3:, 3:], w)) <= CHI2_3_95)
+    n = len(inside_p)
+    return {"poses": n, "position": float(np.mean(inside_p)) if n else float("nan"),
+            "rotation": float(np.mean(inside_r)) if n else float("nan")}

@@ -21,7 +21,12 @@ import numpy as np
 
 from ..core.camera import SEVEN_SCENES_DEFAULT, TUM_CAMERAS, Intrinsics
 from ..core.errors import FrameError, InputError
-from ..core.geometry import interpolate_pose, nearest_rotation, read_tum_trajectory, tum_line
+from ..core.geometry import (
+    interpolate_pose,
+    nearest_rotation,
+    read_tum_trajectory,
+    tum_line,
+)
 from ..core.jsonfile import read_json
 
 NATIVE_FORMAT = "rgbd-reloc-frames/1"
@@ -187,12 +192,16 @@ def detect_layout(root: Path) -> str:
     if any(root.glob("frame-*.color.*")):
         return "7scenes"
     raise FrameError(f"{root}: not a frame directory (no frames.csv/meta.json, no rgb.txt+depth.txt, "
-                           "no frame-*.color.* files)")
+                           "no frame-*.color.* files) nor a ROS 2 bag (no metadata.yaml)")
 
 
-def open_frames(path, tum_camera: str | None = None) -> FrameSource:
-    """Open a frame directory of any supported layout (native, TUM RGB-D, 7-Scenes)."""
+def open_frames(path, tum_camera: str | None = None, bag: dict | None = None) -> FrameSource:
+    """Open a frame directory of any supported layout (native, TUM RGB-D, 7-Scenes), or a ROS 2 bag
+    folder (``rosbag.read_bag``, with the options in ``bag``: topics, frames, cache folder)."""
     root = Path(path)
+    from .rosbag import is_rosbag, read_bag
+    if is_rosbag(root):
+        return _open_native(read_bag(root, FrameWriter, TUM_ASSOCIATION_S, **(bag or {})))
     layout = detect_layout(root)
     if layout == "native":
         return _open_native(root)
@@ -482,9 +491,10 @@ class FrameWriter:
         self.close()
 
 
-def convert(src, dst, tum_camera: str | None = None, progress=None) -> FrameSource:
-    """Copy any readable frame directory to a native one, keeping images and depth units exactly."""
-    source = open_frames(src, tum_camera=tum_camera)
+def convert(src, dst, tum_camera: str | None = None, progress=None, bag: dict | None = None) -> FrameSource:
+    """Copy any readable frame directory (or ROS 2 bag) to a native one, keeping images and depth
+    units exactly."""
+    source = open_frames(src, tum_camera=tum_camera, bag=bag)
     it = source if progress is None else progress(source)
     with FrameWriter(dst, source.intrinsics, depth_scale=source.depth_scale) as w:
         for fr in it:
@@ -500,13 +510,13 @@ def convert(src, dst, tum_camera: str | None = None, progress=None) -> FrameSour
 
 
 def select(src, dst, every: int = 1, start: int = 0, stop: int | None = None,
-           tum_camera: str | None = None) -> FrameSource:
+           tum_camera: str | None = None, bag: dict | None = None) -> FrameSource:
     """A native frame directory ``dst`` listing every ``every``-th frame of ``src[start:stop]``: its
     ``frames.csv`` holds the absolute paths of the source's image files (nothing is copied) and
     ``poses.txt`` their poses, so one sequence can be split into a map and queries. A ``frames.csv``
     path may point outside its folder; an absolute one is read as it is. A 7-Scenes source (whose
     depth PNGs also mark 65535 invalid, which a native folder does not) is refused: convert it first."""
-    source = open_frames(src, tum_camera=tum_camera)
+    source = open_frames(src, tum_camera=tum_camera, bag=bag)
     if int(every) < 1:
         raise InputError(f"every must be at least 1, got {every}")
     picked = list(source)[slice(int(start), None if stop is None else int(stop), int(every))]

@@ -10,8 +10,23 @@ import numpy as np
 
 from ..core.choices import ONNX_FEATURES, PRECISIONS
 from ..core.errors import FrameError, InputError
-from ..core.geometry import lift_keypoints, rotation_error_deg, transform, translation_error
-from ..map.format import MAP_FORMAT, SMALL_H, SMALL_W, RelocMap, _json_safe, save_map, small_depth, to_mm
+from ..core.geometry import (
+    lift_keypoints,
+    rotation_error_deg,
+    transform,
+    translation_error,
+)
+from ..core.log import emitter
+from ..map.format import (
+    MAP_FORMAT,
+    SMALL_H,
+    SMALL_W,
+    RelocMap,
+    _json_safe,
+    save_map,
+    small_depth,
+    to_mm,
+)
 
 
 def select_keyframes(poses: list[np.ndarray], motion_m: float | None, motion_deg: float | None) -> list[int]:
@@ -79,12 +94,14 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
     to fit the auto-alpha table stored in the header. ``max_side``: the longer side in pixels the
     learned local features see (None: the frames' size); ``"auto"`` (with ``calibrate``, learned
     features, frames larger than ``resolution.AUTO_SIDE``): the smaller size where the map's own
-    keyframes show no loss (``resolution.choose_side``), else the frames' size.
+    keyframes show no loss (``resolution.choose_side``), else the frames' size. ``log``: where the
+    build's notes go (None: the ``rgbd_reloc.mapping`` logger, ``core.log``).
     """
     from ..features.factory import make_global_descriptors, make_local_extractor
     from ..io.frames import FrameSource, open_frames
     from ..retrieval.alpha import calibrate_alpha, degraded_copies, query_stats
 
+    log = emitter(log, "mapping")
     src = frames if isinstance(frames, FrameSource) else open_frames(frames)
     unposed = [f for f in src if f.pose is None]
     if len(unposed) == len(src):
@@ -163,13 +180,12 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
                                   median or ref, small.max_side, seed=seed, progress=progress)
         if side_choice["max_side"] is not None:
             local, extractor = local_small, small
-        if log:
-            at = f"{side_choice['max_side']} px" if side_choice["max_side"] else "the frames' own size"
-            why = side_choice.get("reason") or (
-                f"correct held-out poses {side_choice['correct_full']} at the frames' size, "
-                f"{side_choice['correct_small']} at {side_choice['candidate']} px (pose stage, then baseline: "
-                "as recorded, darkened)")
-            log(f"local features at {at}: {why}")
+        at = f"{side_choice['max_side']} px" if side_choice["max_side"] else "the frames' own size"
+        why = side_choice.get("reason") or (
+            f"correct held-out poses {side_choice['correct_full']} at the frames' size, "
+            f"{side_choice['correct_small']} at {side_choice['candidate']} px (pose stage, then baseline: "
+            "as recorded, darkened)")
+        log(f"local features at {at}: {why}")
     arrays.update(local.arrays())
     dim, binary = local.dim, arrays["descriptors"].dtype == np.uint8
     calibration = None
@@ -186,8 +202,7 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
             calibration = calibrate_alpha(arrays["global_rgb"], arrays["global_depth"], arrays["T_wc"], samples,
                                           valid_ref=float(np.percentile(valid_share, 10)) * 0.8)
         except ValueError as e:
-            if log:
-                log(f"auto-alpha not calibrated: {e}")
+            log(f"auto-alpha not calibrated: {e}")
     header = {
         "format": MAP_FORMAT,
         "created_unix": time.time(),
@@ -222,7 +237,7 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         from .calibrate import calibrate as calibrate_pose
         header.update(calibrate_pose(RelocMap(path=Path(out), header=header, **arrays), lambda k: kfs[k], extractor,
                                      seed=seed, progress=progress))
-        for key in ("pose_reference", "pose_gate"):
-            if log and header[key].get("reason"):
+        for key in ("pose_reference", "pose_gate", "pose_covariance"):
+            if header[key].get("reason"):
                 log(f"{key.replace('_', ' ')}: {header[key]['reason']}")
     return save_map(out, header, arrays)

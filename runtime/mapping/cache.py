@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..core.choices import PRECISIONS
 from ..core.errors import InputError, MapError
+from ..core.log import emitter
 from ..core.progress import progress
 from ..features.factory import default_features, default_global
 from ..io.frames import open_frames
@@ -51,18 +52,22 @@ def _models_tag(features: str, global_desc: str, precision: str = "fp32") -> str
 
 
 def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_dir: Path,
-                max_features: int = 2000, threads: int | None = None, log=print,
-                precision: str | None = None) -> Path:
-    """A map folder as it is, or a frame directory built into a cached map (reused when already built).
+                max_features: int = 2000, threads: int | None = None, log=None,
+                precision: str | None = None, bag: dict | None = None) -> Path:
+    """A map folder as it is, or a frame directory (or ROS 2 bag) built into a cached map (reused
+    when already built).
 
     A map is built with the ``precision`` ONNX variants (None: fp32); the cache key names the
     precision and hashes those models, so each precision has its own cached map."""
+    log = emitter(log, "mapping")
     p = Path(map_arg)
     if (p / "header.json").is_file():
         return p
     if not p.is_dir():
         raise FileNotFoundError(f"{p}: no such map folder or frame directory")
-    open_frames(p)  # reports a malformed frame directory with the file at fault
+    # reports a malformed frame directory with the file at fault; a ROS 2 bag is read (once) into
+    # the frame directory the map is built from (``bag``: its options)
+    p = Path(open_frames(p, bag=bag).root)
     features = features or default_features()
     global_desc = global_desc or default_global()
     precision = precision or "fp32"

@@ -40,9 +40,9 @@ EXCLUDE_REL = 0.05          # candidates nearer than this share of the map's med
 
 
 def calibrate(rmap, frame_of, extractor, seed: int = 0, progress=None, conf=None) -> dict:
-    """A map's calibration on its own keyframes: ``{"pose_reference": ..., "pose_gate": ...}`` for
-    its header (``calibrate_refinement``, then ``calibrate_gate`` with the refinement check that
-    reference implies). ``frame_of(k)``: keyframe k's source frame (``frames.Frame``, full
+    """A map's calibration on its own keyframes: ``{"pose_reference": ..., "pose_gate": ...,
+    "pose_covariance": ...}`` for its header (``calibrate_refinement``, then ``calibrate_gate`` and
+    ``calibrate_covariance`` with the refinement check that reference implies). ``frame_of(k)``: keyframe k's source frame (``frames.Frame``, full
     resolution); ``extractor``: the map's local features; ``conf``: the shipped pose configuration
     (None: ``PoseConfig()``), scaled here to the map's median depth."""
     from ..pose.config import PoseConfig, scale_factor, scaled
@@ -55,7 +55,9 @@ def calibrate(rmap, frame_of, extractor, seed: int = 0, progress=None, conf=None
     conf = replace(conf, refine_check=ref.get("instant") != "depth")
     gate = calibrate_gate(views, lambda k: frame_of(k).rgbd(), rmap.intrinsics, extractor, conf, med, seed=seed,
                           progress=progress)
-    return {"pose_reference": ref, "pose_gate": gate}
+    cov = calibrate_covariance(views, lambda k: frame_of(k).rgbd(), rmap.intrinsics, extractor, conf, med,
+                               seed=seed, progress=progress)
+    return {"pose_reference": ref, "pose_gate": gate, "pose_covariance": cov}
 
 
 def _offsets(T: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -263,3 +265,128 @@ def calibrate_gate(views: list, frames, intrinsics, extractor, conf, median_dept
             attempts.append((est.method, ev, bool(good)))
     out = _choose_gate(attempts, conf)
     return {"calibrated": True, "held_out": len(pick), "methods": out}
+
+
+COVARIANCE_FRAMES = 32      # held-out keyframes of the covariance calibration
+
+
+# The covariance's scale and floor (``pose.covariance``) tried: the scale on a log grid, the floor's
+# standard deviation as a share of the map's median depth, the rotation floor's in degrees.
+COVARIANCE_SCALES = tuple(float(x) for x in np.geomspace(1.0, 3000.0, 36))
+COVARIANCE_FLOORS_REL = (0.0, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015)
+COVARIANCE_FLOORS_DEG = (0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0)
+
+
+MIN_COVARIANCE_POSES = 12   # held-out poses the fit needs; fewer: the shipped calibration applies
+
+
+def fit_covariance(raw: list, errors: list, median_depth: float, coverage: float = 0.95,
+                   deltas: list | None = None) -> dict:
+    """The tightest ``scale * raw + floor`` (``pose.covariance.calibrated``) under which at least
+    ``coverage`` of the held-out position errors, and alike of the rotation errors, lie inside their
+    95 % ellipsoid: of the grid's (scale, floor) pairs that reach it, the one with the smallest median
+    ellipsoid volume. ``raw``: 6x6 raw covariances; ``errors``: (position error, rotation vector)
+    pairs in the map frame; ``deltas``: each pose's disagreement of its two fits (or None), whose
+    variance is added unscaled. Where nothing on the grid reaches it, the pair that covers most."""
+    from ..pose.covariance import CHI2_3_95, disagreement_variance
+    C = np.array(raw, np.float64)
+    D = np.array([disagreement_variance(d) for d in (deltas or [None] * len(C))], np.float64)
+    E = np.array([e for e, _ in errors], np.float64)
+    W = np.array([w for _, w in errors], np.float64)
+
+    def fit(block, V, floors):
+        best = None
+        for s in COVARIANCE_SCALES:
+            for f in floors:
+                S = s * C[:, block, block] + (D[:, block] + f)[:, :, None] * np.eye(3)
+                d2 = np.einsum("ni,ni->n", V, np.linalg.solve(S, V[..., None])[..., 0])
+                share = float(np.mean(d2 <= CHI2_3_95))
+                vol = float(np.median(np.linalg.det(S)))
+                key = (share < coverage, vol if share >= coverage else -share)
+                if best is None or key < best[0]:
+                    best = (key, s, f, share)
+        return best
+
+    pos = fit(slice(0, 3), E, [(r * median_depth) ** 2 for r in COVARIANCE_FLOORS_REL])
+    rot = fit(slice(3, 6), W, [np.radians(d) ** 2 for d in COVARIANCE_FLOORS_DEG])
+    # one scale for the whole matrix (its cross terms are the alignment's); the rotation's own fit
+    # decides only its floor, at that scale
+    s = pos[1]
+    S = s * C[:, 3:, 3:]
+    floor_r = rot[2]
+    for f in [np.radians(d) ** 2 for d in COVARIANCE_FLOORS_DEG]:
+        d2 = np.einsum("ni,ni->n", W, np.linalg.solve(S + (D[:, 3:] + f)[:, :, None] * np.eye(3), W[..., None])[..., 0])
+        if np.mean(d2 <= CHI2_3_95) >= coverage:
+            floor_r = f
+            break
+    d2r = np.einsum("ni,ni->n", W, np.linalg.solve(S + (D[:, 3:] + floor_r)[:, :, None] * np.eye(3),
+                                                   W[..., None])[..., 0])
+    return {"scale": s, "floor_m2": pos[2], "floor_rad2": float(floor_r),
+            "floor_rel": float(np.sqrt(pos[2]) / median_depth), "held_out_poses": len(C),
+            "inside_95_position": round(pos[3], 3), "inside_95_rotation": round(float(np.mean(d2r <= CHI2_3_95)), 3)}
+
+
+def calibrate_covariance(views: list, frames, intrinsics, extractor, conf, median_depth: float,
+                         n: int = COVARIANCE_FRAMES, seed: int = 0, progress=None) -> dict:
+    """The covariance's scale and floor of a map (``fit_covariance``) for each kind of pose
+    (``pose.covariance.pose_kind``): held-out keyframes localized as queries against their nearest
+    other keyframes (as in ``calibrate_gate``), colour as recorded and darkened, by the shipped pose
+    stage (feature poses refined by the depth: ``refined``), by it without the refinement
+    (``features``, as ``--refine none`` and the baseline report them) and by depth alone
+    (``depth``, as a blind colour camera gives them). The errors are against the keyframes' own
+    poses; poses outside 5 cm (at the map's scale) and 5 degrees are left out of the fit. A kind
+    with fewer than ``MIN_COVARIANCE_POSES`` poses keeps the shipped calibration, and says so."""
+    from ..io.illumination import dark_modify
+    from ..pose.covariance import pose_kind, raw_covariance
+    from ..pose.estimate import estimate_pose
+
+    K = len(views)
+    if K < MIN_KEYFRAMES:
+        return {"calibrated": False, "reason": f"{K} keyframes (< {MIN_KEYFRAMES}): the shipped covariance applies"}
+    T = np.stack([v.T_wc for v in views])
+    rng = np.random.default_rng([seed, 47])
+    pick = np.sort(rng.choice(K, size=min(n, K), replace=False))
+    unrefined = replace(conf, refine="", method="features")
+    depth_only = replace(conf, method="icp")
+    samples: dict = {kind: ([], [], []) for kind in ("refined", "features", "depth")}
+    wrong = 0
+    s = conf.scale or 1.0
+    it = pick if progress is None else progress(pick, desc="calibrate covariance", total=len(pick))
+    for k in it:
+        k = int(k)
+        near = [views[j] for j in _candidates(T, k, EXCLUDE_REL * median_depth)]
+        if not near:
+            continue
+        color, depth = frames(k)
+        dark = extractor(dark_modify(color, rng)[0])
+        for feats, c in ((views[k].features, conf), (dark, conf), (views[k].features, unrefined),
+                         (dark, unrefined), (None, depth_only)):
+            est = estimate_pose(feats, depth, intrinsics, near, c)
+            if not est.ok or est.information is None:
+                continue
+            dt = est.T_wc[:3, 3] - T[k][:3, 3]
+            dw = _rotvec(est.T_wc[:3, :3] @ T[k][:3, :3].T)
+            if np.linalg.norm(dt) > 0.05 * s or np.degrees(np.linalg.norm(dw)) > 5.0:
+                wrong += 1          # a wrong pose is the gate's business, not the covariance's
+                continue
+            raw, errors, deltas = samples[pose_kind(est.method, est.disagreement)]
+            raw.append(raw_covariance(est.information))
+            errors.append((dt, dw))
+            deltas.append(est.disagreement)
+    kinds = {}
+    for kind, (raw, errors, deltas) in samples.items():
+        if len(raw) < MIN_COVARIANCE_POSES:
+            kinds[kind] = {"calibrated": False, "held_out_poses": len(raw),
+                           "reason": f"{len(raw)} held-out poses (< {MIN_COVARIANCE_POSES}): the shipped covariance"}
+        else:
+            kinds[kind] = {"calibrated": True, **fit_covariance(raw, errors, median_depth, deltas=deltas)}
+    if not any(v["calibrated"] for v in kinds.values()):
+        return {"calibrated": False, "reason": "too few held-out poses of every kind: the shipped covariance applies",
+                "kinds": kinds}
+    return {"calibrated": True, "kinds": kinds, "wrong_poses_left_out": wrong}
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """The rotation vector (axis times angle, radians) of a rotation matrix."""
+    import cv2
+    return cv2.Rodrigues(np.asarray(R, np.float64))[0].ravel()

@@ -34,9 +34,17 @@ import numpy as np
 from ..core.budget import NO_DEADLINE, Deadline
 from ..core.camera import Intrinsics
 from ..core.errors import InputError
-from ..core.geometry import inv_se3, lift_keypoints, ransac_kabsch, rotation_error_deg, se3, transform
+from ..core.geometry import (
+    inv_se3,
+    lift_keypoints,
+    ransac_kabsch,
+    rotation_error_deg,
+    se3,
+    transform,
+)
 from ..features.base import Features
 from .config import PoseConfig, for_query
+from .covariance import pixel_information, point_information
 from .icp import DepthQuery, depth_evidence, localize_depth, refine_joint, refine_pose
 from .matching import match_descriptors
 
@@ -57,6 +65,10 @@ class PoseEstimate:
     support: dict = field(default_factory=dict)    # keyframe name -> inlier count
     timings: dict = field(default_factory=dict)    # stage -> milliseconds
     details: dict = field(default_factory=dict)
+    # the 6x6 information of the evidence the pose was fitted on (``covariance``), uncalibrated
+    information: np.ndarray | None = None
+    # the depth refinement's pose minus the features' (``covariance.disagreement_variance``)
+    disagreement: np.ndarray | None = None
 
 
 def pool_correspondences(query_feats: Features, candidates, conf: PoseConfig, which=None, executor=None,
@@ -224,7 +236,8 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
         icp_est = PoseEstimate(
             r.ok, r.T_wc if r.ok else None, reason=r.reason, confidence=r.confidence,
             inliers=r.inliers, num_correspondences=r.num_points, method="icp", T_attempt=r.T_wc,
-            inlier_ratio=r.fitness, rmse=r.rmse, timings=timings, details=r.details)
+            inlier_ratio=r.fitness, rmse=r.rmse, timings=timings, details=r.details,
+            information=r.details.get("information"))
         if icp_est.ok or est is None:
             if not icp_est.ok and est is None and query_feats is not None and len(query_feats) == 0:
                 icp_est.reason = f"no local features; depth-only: {r.reason}"
@@ -355,7 +368,11 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
         if r is not None:
             shift = float(np.linalg.norm(r[:3, 3] - T[:3, 3]))
             turn = rotation_error_deg(r, T)
-            refined = {"icp_shift": shift, "icp_turn": turn, "icp_refined": 0}
+            refined = {"icp_shift": shift, "icp_turn": turn, "icp_refined": 0,
+                       # the depth's pose minus the features' (position, rotation vector): two fits
+                       # on different evidence; their disagreement enters the covariance
+                       "icp_delta": np.concatenate([r[:3, 3] - T[:3, 3],
+                                                    cv2.Rodrigues(r[:3, :3] @ T[:3, :3].T)[0].ravel()])}
             if shift <= conf.icp.max_refine_shift and turn <= conf.icp.max_refine_turn:
                 T_depth = r
                 T_new, decided = _refined_pose(T, r, Xw[inl], uv[inl], intr, conf)
@@ -370,8 +387,9 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if conf.depth_check and method == "kabsch" and scene.usable:
         deadline.check("the depth check")
     est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
-                T_check=T_depth)
+                T_check=T_depth, refined=bool(refined.get("icp_refined")))
     est.details.update(refined)
+    est.disagreement = refined.get("icp_delta")
     est.details["early_exit"] = int(solved is not None)
     return est
 
@@ -438,9 +456,10 @@ def _refined_pose(T_feat, T_ref, Xw, uv, intr: Intrinsics, conf: PoseConfig):
 
 
 def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf: PoseConfig, base,
-          scene: DepthQuery, T_check=None) -> PoseEstimate:
+          scene: DepthQuery, T_check=None, refined: bool = False) -> PoseEstimate:
     """The gate (module doc). ``T_check``: the pose that fits the query depth (its ICP refinement)
-    for the depth check, when it differs from the reported ``T``; None: ``T``."""
+    for the depth check, when it differs from the reported ``T``; None: ``T``. ``refined``: the
+    reported pose is the depth refinement's (its information then includes the depth's)."""
     uniq = int(len(np.unique(qi[inl])))
     ratio = uniq / max(len(np.unique(qi)), 1)
     Pc = lifted[0][qi[inl]] if method == "kabsch" else transform(inv_se3(T), Xw[inl])
@@ -454,17 +473,23 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     confidence = _confidence_from_evidence(uniq, ratio, spread, conf, min_spread=min_spread)
     details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf, "inlier_range": at_range * conf.ref_depth}
     dev = None
-    if conf.depth_check and method == "kabsch" and scene.usable:
+    kab = method == "kabsch"
+    if conf.depth_check and kab and scene.usable:
         t0 = time.perf_counter()
         dev = depth_evidence(query_depth, intr, cands, T if T_check is None else T_check, conf.icp, scene=scene)
         base["timings"]["depth_check"] = (time.perf_counter() - t0) * 1e3
         if dev is not None:
             details.update({"depth_fitness": dev["fitness"], "depth_violation": dev["violation"],
                             "depth_rmse": dev["rmse"]})
+    if kab:
+        info, _ = point_information(Pc, Xw[inl], T)
+    else:
+        info, _ = pixel_information(Xw[inl], uv[inl], T, intr)
+    if refined and dev is not None:       # the refinement fitted the pose to the depth too
+        info = info + dev["information"]
     est = PoseEstimate(False, None, confidence=confidence, inliers=uniq, method=method, T_attempt=T,
                        inlier_ratio=ratio, rmse=rmse, spread=spread, support=support,
-                       details=details, **base)
-    kab = method == "kabsch"
+                       details=details, information=info, **base)
     min_inl = conf.min_inliers if kab else conf.pnp_min_inliers
     min_ratio = conf.min_inlier_ratio if kab else conf.pnp_min_inlier_ratio
     if uniq < min_inl:

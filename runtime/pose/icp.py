@@ -23,6 +23,7 @@ import numpy as np
 from ..core.budget import NO_DEADLINE, Deadline
 from ..core.camera import Intrinsics
 from ..core.geometry import inv_se3, rotation_error_deg, rotvec_to_R, se3, transform
+from .covariance import plane_information
 
 
 @dataclass(frozen=True)
@@ -467,8 +468,10 @@ def _align_joint(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: fl
 
 
 def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float,
-             free_space: tuple = (0.05, 0.03)) -> dict:
-    """Fitness evidence of a pose: fitness, rmse, free-space violation, constraint, inlier count.
+             free_space: tuple = (0.05, 0.03), information: bool = False) -> dict:
+    """Fitness evidence of a pose: fitness, rmse, free-space violation, constraint, inlier count,
+    and with ``information`` the point-to-plane information of the associated points
+    (``covariance.plane_information``; None without).
     ``free_space``: (margin metres, share of the depth) of ``_free_space``."""
     st = _stack(targets)
     Pw = transform(T, src_cam)
@@ -482,6 +485,7 @@ def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float
     center = Pw.mean(0) if n else np.zeros(3)
     _, H, _ = _gn_step(Pw, (idx, q, nrm), 1e9, center)
     constraint = constraint_rot = 0.0
+    info = plane_information(Pw[idx], nrm, r, T)[0] if information else None
     if H is not None and len(r) > 0:
         constraint = float(np.linalg.eigvalsh(H[3:, 3:] / len(r))[0])
         # rotations, made dimensionless by the associated points' mean squared distance from the
@@ -498,6 +502,7 @@ def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float
         "constraint_rot": constraint_rot,
         "inliers": int(on_surface.sum()),
         "points": n,
+        "information": info,        # point-to-plane, in the order of ``covariance``
     }
 
 
@@ -585,7 +590,7 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
         for lvl in range(1, len(levels)):
             T = align(levels[lvl], targets, T, conf.thresholds[lvl], conf.iterations[lvl], conf.huber,
                       conf.noise_weights, conf.tolerance)
-        ev = evaluate(levels[-1], targets, T, conf.inlier_distance, _fs(conf))
+        ev = evaluate(levels[-1], targets, T, conf.inlier_distance, _fs(conf), information=True)
         finals.append((ev["fitness"] - ev["violation"], T, ev))
     finals.sort(key=lambda x: -x[0])
     best, T, ev = finals[0]
@@ -682,4 +687,4 @@ def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     src = _subsample(sc.points(conf.strides[-1]), conf.check_points, rng)
     if len(src) < 50:
         return None
-    return evaluate(src, sc.stack, T, conf.inlier_distance, _fs(conf))
+    return evaluate(src, sc.stack, T, conf.inlier_distance, _fs(conf), information=True)

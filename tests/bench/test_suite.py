@@ -9,7 +9,14 @@ import pytest
 from rgbd_reloc.export.synth.cli import main as synth_main
 from rgbd_reloc.export.synth.handheld import angular_speed_deg
 from rgbd_reloc.export.synth.scene import build_scene
-from rgbd_reloc.export.synth.suite import SCALES, SIZES, SUITE_SEED, render_suite, suite_config, write_tum_split
+from rgbd_reloc.export.synth.suite import (
+    SCALES,
+    SIZES,
+    SUITE_SEED,
+    render_suite,
+    suite_config,
+    write_tum_split,
+)
 from rgbd_reloc.runtime.bench.suite import parse_protocol, read_suite, trusted_metrics
 from rgbd_reloc.runtime.cli.bench import main as bench_main
 from rgbd_reloc.runtime.core import geometry as g
@@ -209,19 +216,36 @@ def test_cli_suite_and_errors(tmp_path, capsys):
     assert "unknown protocol" in capsys.readouterr().err
 
 
-def test_defaults_are_not_below_the_baseline_at_any_scale(suite, tmp_path):
+@pytest.fixture(scope="module")
+def suite_rows(suite, tmp_path_factory):
+    """Every ci suite protocol run with the defaults and the plain baseline (alpha auto)."""
+    from rgbd_reloc.runtime.bench.suite import read_suite, run_suite
+    out = tmp_path_factory.mktemp("suite-runs")
+    return run_suite(read_suite(suite), out / "runs", configs=["default", "baseline"], alpha="auto",
+                     cache_dir=out / "cache", threads=1, log=lambda m: None)
+
+
+def test_defaults_are_not_below_the_baseline_at_any_scale(suite_rows):
     """The generalization bar on the ci suite: at desk, room and hall scale, and on each walk, the
     default pose stage localizes at least as many queries within 5 cm / 5 deg as the plain
     baseline (RANSAC-Kabsch, no refinement, an inlier-count gate), and reports no more wrong ones."""
-    from rgbd_reloc.runtime.bench.suite import read_suite, run_suite
-    protocols = [p for p in read_suite(suite) if p.name.split("-")[1] in ("loop", "rotation")]
-    assert {p.name.split("-")[0] for p in protocols} == {"desk", "room", "hall"}
-    rows = run_suite(protocols, tmp_path / "runs", configs=["default", "baseline"], alpha="auto",
-                     cache_dir=tmp_path / "cache", threads=1, log=lambda m: None)
-    by = {(r["protocol"], r["config"]): r for r in rows}
-    for p in protocols:
-        d, b = by[(p.name, "default")], by[(p.name, "baseline")]
+    by = {(r["protocol"], r["config"]): r for r in suite_rows}
+    names = sorted({r["protocol"] for r in suite_rows if r["protocol"].split("-")[1] in ("loop", "rotation")})
+    assert {n.split("-")[0] for n in names} == {"desk", "room", "hall"}
+    for name in names:
+        d, b = by[(name, "default")], by[(name, "baseline")]
         n = d["queries"]
-        assert round(d["full"] * n) >= round(b["full"] * n), (p.name, d["full"], b["full"])
+        assert round(d["full"] * n) >= round(b["full"] * n), (name, d["full"], b["full"])
         wrong = lambda r: round(r["reported"] * n) - round(r["full"] * n)  # noqa: E731
-        assert wrong(d) <= wrong(b), (p.name, wrong(d), wrong(b))
+        assert wrong(d) <= wrong(b), (name, wrong(d), wrong(b))
+
+
+def test_covariance_covers_the_suite_errors(suite_rows):
+    """Pooled over the nine ci protocols (three scales, three walks), the share of reported
+    positions inside the 95 % ellipsoid of their covariance lies between 85 % and 99 % (issue 16)."""
+    rows = [r for r in suite_rows if r["config"] == "default"]
+    assert len(rows) == 9 and all("error" not in r for r in rows)
+    n = sum(r["covariance_poses"] for r in rows)
+    inside = sum(r["inside_95_position"] * r["covariance_poses"] for r in rows if r["covariance_poses"])
+    assert n >= 50, [(r["protocol"], r["covariance_poses"]) for r in rows]
+    assert 0.85 <= inside / n <= 0.99, [(r["protocol"], r["covariance_poses"], r["inside_95_position"]) for r in rows]
