@@ -3,6 +3,7 @@
   reloc-map build FRAMES --out MAP [--features xfeat|superpoint|sift|asift|orb] [--global thumbnail|netvlad]
                                    [--keyframe-motion METRES,DEGREES] [--max-features N]
                                    [--precision fp32|fp16|int8] [--local-side auto|full|PIXELS]
+                                   [--from-colmap MODEL_DIR]
   reloc-map calibrate MAP [--frames FRAMES]     the pose reference and gate of a map built before them
   reloc-map verify MAP                          every array against the sha256 in its header
   reloc-map info MAP                            extent, keyframes, points, size, calibrations
@@ -10,7 +11,8 @@
                                                 a coloured point cloud (binary PLY) and the keyframe poses
 
 FRAMES is any readable frame directory (native, TUM RGB-D, 7-Scenes) or ROS 2 bag (poses from
-/tf: --pose-frames) whose frames carry camera-to-world poses. The map folder holds the global descriptors (RGB and depth), the local
+/tf: --pose-frames) whose frames carry camera-to-world poses, or take them from a COLMAP
+reconstruction of the frames (--from-colmap; scaled to metres by the depth). The map folder holds the global descriptors (RGB and depth), the local
 features and their world-frame 3D points of every keyframe, the auto-alpha calibration and the pose
 reference (which camera the poses are: `reloc-map calibrate MAP` for a map built before it).
 --precision picks the shipped ONNX variants (models/<stem>.<precision>.onnx) the map is built with;
@@ -67,9 +69,14 @@ def cmd_build(a) -> int:
     features = a.features or default_features()
     gkind = a.global_desc or default_global()
     frames = open_frames(a.frames, **source_kwargs(a))
+    skip_unposed = a.skip_unposed
+    if a.from_colmap is not None:
+        from ..io.colmap import colmap_frames
+        frames, _ = colmap_frames(a.from_colmap, frames, log=lambda m: print(m, file=sys.stderr))
+        skip_unposed = True         # the frames the reconstruction did not register
     out = build_map(frames, a.out, features=features, global_desc=gkind, max_features=a.max_features,
                     keyframe_motion=a.keyframe_motion, calibrate=not a.no_calibrate, calib_frames=a.calib_frames,
-                    seed=a.seed, threads=a.threads, skip_unposed=a.skip_unposed, progress=progress,
+                    seed=a.seed, threads=a.threads, skip_unposed=skip_unposed, progress=progress,
                     precision=a.precision,
                     max_side=a.local_side)
     m = load_map(out)
@@ -215,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep a frame only when it moved this far or turned this much from the last kept one "
                         "(default: keep every frame)")
     p.add_argument("--skip-unposed", action="store_true", help="leave out frames without a pose instead of refusing")
+    p.add_argument("--from-colmap", type=Path, default=None, metavar="MODEL_DIR",
+                   help="take the poses from a COLMAP sparse model of these frames (cameras/images/points3D, text "
+                        "or binary), scaled to metres by the frames' depth; unregistered frames are left out")
     p.add_argument("--no-calibrate", action="store_true", help="skip the auto-alpha calibration")
     p.add_argument("--calib-frames", type=int, default=40, help="keyframes degraded for the calibration (default 40)")
     p.add_argument("--seed", type=int, default=0, help="seed of the calibration's random choices (default 0)")

@@ -63,6 +63,8 @@ def main(argv=None) -> int:
 
 def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     config = config_from_args(a)
+    if a.out_bag is not None and (a.live or a.demo):
+        ap.error("--out-bag writes the poses of a run over QUERIES; not with --live or --demo")
     if a.live:
         if not a.map:
             ap.error("--live needs --map")
