@@ -12,12 +12,13 @@ from rgbd_reloc.runtime.core.geometry import read_tum_trajectory, transform
 from rgbd_reloc.runtime.io.demo import demo_dir
 from rgbd_reloc.runtime.map.export import map_cloud, read_ply, write_ply
 from rgbd_reloc.runtime.map.format import load_map
-from rgbd_reloc.runtime.mapping.cache import resolve_map
+from rgbd_reloc.runtime.mapping.build import build_map
 
 
 @pytest.fixture(scope="module")
 def demo_map(tmp_path_factory):
-    path = resolve_map(demo_dir() / "map", "sift", "thumbnail", tmp_path_factory.mktemp("exp"), log=lambda m: None)
+    path = build_map(demo_dir() / "map", tmp_path_factory.mktemp("exp") / "demo.map", features="sift",
+                     global_desc="thumbnail", calibrate=False)
     return load_map(path)
 
 
@@ -69,11 +70,13 @@ def test_library_logs_instead_of_printing(demo_map, tmp_path, caplog, capsys, mo
     from rgbd_reloc.runtime.runner import run_queries
     monkeypatch.setattr(LOGGER, "handlers", [])        # as in a program that never ran a CLI
     caplog.set_level(logging.INFO, logger="rgbd_reloc")
-    cache = demo_map.path.parent
-    resolve_map(demo_dir() / "map", "sift", "thumbnail", cache)
-    run_queries(demo_dir() / "query", demo_map.path, tmp_path / "run", limit=1, cache_dir=cache)
+    run_queries(demo_dir() / "query", demo_map.path, tmp_path / "run", limit=1)
     said = [(r.name, r.getMessage()) for r in caplog.records]
-    assert any(n == "rgbd_reloc.mapping" and m.startswith("map: cached") for n, m in said), said
     assert any(n == "rgbd_reloc.runner" and m.startswith("engine ") for n, m in said), said
+    # a map of too few keyframes to calibrate says so through the logger too
+    build_map(demo_dir() / "map", tmp_path / "few.map", features="sift", global_desc="thumbnail",
+              keyframe_motion=(10.0, 360.0))
+    said = [(r.name, r.getMessage()) for r in caplog.records]
+    assert any(n == "rgbd_reloc.mapping" and "not calibrated" in m for n, m in said), said
     out = capsys.readouterr()
     assert "map:" not in out.out + out.err and "engine" not in out.out + out.err

@@ -19,9 +19,7 @@ from rgbd_reloc.runtime.core.geometry import (
 from rgbd_reloc.runtime.io.demo import demo_dir
 from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.map.format import ARRAYS, load_map
-from rgbd_reloc.runtime.mapping.build import build_map
 from rgbd_reloc.runtime.ros.bag import write_frames_bag
-
 
 CAMERA_IN_BODY = "0.12 -0.03 0.25 -0.5 0.5 -0.5 0.5"        # an optical frame on a robot: z forward = body x
 
@@ -66,45 +64,57 @@ def test_bags_read_back_as_the_frames(bags, tmp_path):
     assert not open_frames(bags / "query-bag", bag={**cache, "world_frame": "odom"}).has_poses
 
 
-def test_a_bag_builds_the_same_map(bags, tmp_path):
-    a = load_map(build_map(demo_dir() / "map", tmp_path / "a", features="xfeat"))
-    b = load_map(build_map(open_frames(bags / "map-bag", bag={"cache_dir": tmp_path / "c"}), tmp_path / "b",
-                           features="xfeat"))
+@pytest.fixture(scope="module")
+def runs(bags, tmp_path_factory):
+    """reloc-run on the frame directories and on their bags, each map built from its source into
+    one cache: (root, the map built from frames, the map built from the bag)."""
+    demo = demo_dir()
+    root = tmp_path_factory.mktemp("runs")
+    cache = ["--cache-dir", str(root / "maps")]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RELOC_CACHE", str(root / "cache"))       # where the bags are read into
+        assert run_main([str(demo / "query"), "--map", str(demo / "map"), "--out", str(root / "dir"),
+                         "--camera-in-body", CAMERA_IN_BODY, *cache]) == 0
+        assert run_main([str(bags / "query-bag"), "--map", str(bags / "map-bag"), "--out", str(root / "bag"),
+                         "--pose-frames", "map:base_link", "--out-bag", str(root / "poses-bag"),
+                         "--bag-storage", "mcap", *cache]) == 0
+    maps = {json.loads((root / r / "run.json").read_text())["map"] for r in ("dir", "bag")}
+    assert len(maps) == 2
+    by_source = {str(load_map(m).header["source"]["path"]).startswith(str(root / "cache")): m for m in maps}
+    return root, load_map(by_source[False]), load_map(by_source[True])
+
+
+def test_a_bag_builds_the_same_map(runs):
+    _, a, b = runs
     for name in ARRAYS:
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         if name == "names":
             assert len(x) == len(y)
             continue
         assert np.array_equal(x, y), name
-    for key in ("pose_reference", "pose_gate", "pose_covariance", "fusion"):
+    for key in ("pose_reference", "pose_gate", "pose_covariance", "fusion", "features"):
         assert a.header[key] == b.header[key], key
 
 
-def test_reloc_run_on_bags_gives_the_frames_poses_and_writes_a_pose_bag(bags, tmp_path, capsys):
-    demo = demo_dir()
-    cache = ["--cache-dir", str(tmp_path / "maps")]
-    assert run_main([str(demo / "query"), "--map", str(demo / "map"), "--out", str(tmp_path / "dir"),
-                     "--camera-in-body", CAMERA_IN_BODY, *cache]) == 0
-    assert run_main([str(bags / "query-bag"), "--map", str(bags / "map-bag"), "--out", str(tmp_path / "bag"),
-                     "--pose-frames", "map:base_link", "--out-bag", str(tmp_path / "poses-bag"),
-                     "--bag-storage", "mcap", *cache]) == 0
-    out = capsys.readouterr()
-    assert "from the bag" in out.err and "poses (mcap)" in out.out
-    ta, Pa = read_tum_trajectory(tmp_path / "dir" / "poses.txt")
-    tb, Pb = read_tum_trajectory(tmp_path / "bag" / "poses.txt")
+def test_reloc_run_on_bags_gives_the_frames_poses_and_writes_a_pose_bag(runs):
+    root, _, _ = runs
+    ta, Pa = read_tum_trajectory(root / "dir" / "poses.txt")
+    tb, Pb = read_tum_trajectory(root / "bag" / "poses.txt")
     assert len(ta) >= 12 and np.allclose(ta, tb) and np.allclose(Pa, Pb, atol=1e-6)
-    sa = json.loads((tmp_path / "dir" / "summary.json").read_text())
-    sb = json.loads((tmp_path / "bag" / "summary.json").read_text())
+    sa = json.loads((root / "dir" / "summary.json").read_text())
+    sb = json.loads((root / "bag" / "summary.json").read_text())
     assert sa["metrics"]["success_5cm_5deg"] == sb["metrics"]["success_5cm_5deg"]
-    # the robot's poses: the camera's times the body's place in the camera frame
-    _, Bb = read_tum_trajectory(tmp_path / "bag" / "body_poses.txt")
+    # the robot's poses, the camera's place on it taken from the bag's /tf_static: the camera's
+    # times the body's place in the camera frame, and the same as the frame run's given by flag
+    _, Bb = read_tum_trajectory(root / "bag" / "body_poses.txt")
+    _, Ba = read_tum_trajectory(root / "dir" / "body_poses.txt")
     T_cb = inv_se3(_T(CAMERA_IN_BODY))
-    assert np.allclose(Bb, Pb @ T_cb, atol=1e-6)
+    assert np.allclose(Bb, Pb @ T_cb, atol=1e-6) and np.allclose(Ba, Bb, atol=1e-6)
     # the pose bag, read the way evo_traj bag2 reads it
     from rosbags.highlevel import AnyReader
-    recs = {r["timestamp"]: r for r in map(json.loads, (tmp_path / "bag" / "results.jsonl").read_text().split("\n")[:-1])
+    recs = {r["timestamp"]: r for r in map(json.loads, (root / "bag" / "results.jsonl").read_text().split("\n")[:-1])
             if r["ok"]}
-    with AnyReader([tmp_path / "poses-bag"]) as reader:
+    with AnyReader([root / "poses-bag"]) as reader:
         conns = {c.topic: c for c in reader.connections}
         assert {c.msgtype for c in conns.values()} == {"geometry_msgs/msg/PoseWithCovarianceStamped"}
         assert conns["/reloc/pose"].msgcount == conns["/reloc/base_pose"].msgcount == len(recs)
@@ -121,7 +131,8 @@ def test_reloc_run_on_bags_gives_the_frames_poses_and_writes_a_pose_bag(bags, tm
         assert seen == len(recs)
 
 
-def test_cli_to_bag_and_refusals(bags, tmp_path, capsys):
+def test_cli_to_bag_and_refusals(bags, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("RELOC_CACHE", str(tmp_path / "cache"))
     demo = demo_dir()
     assert frames_main(["to-bag", str(demo / "query"), str(tmp_path / "b"), "--storage", "mcap"]) == 0
     assert "16 frames (mcap)" in capsys.readouterr().out
