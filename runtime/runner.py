@@ -76,10 +76,10 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
     src = open_frames(queries, tum_camera=tum_camera, bag=bag)
     from_bag = src.root / "bag.json"
     if config.camera_in_body is None and from_bag.is_file():
-        body = read_json(from_bag, InputError).get("camera_in_body")
-        if body:
-            config = replace(config, camera_in_body=tuple(float(x) for x in body))
-            log(f"the camera in {read_json(from_bag, InputError).get('body_frame')}: {' '.join(body)} (from the bag)")
+        info = read_json(from_bag, InputError)
+        if info.get("camera_in_body"):
+            config = replace(config, camera_in_body=tuple(float(x) for x in info["camera_in_body"]))
+            log(f"the camera in {info.get('body_frame')}: {' '.join(info['camera_in_body'])} (from the bag)")
     mpath = resolve_map(map_path, config.features, config.global_desc, Path(cache_dir or default_cache_dir()),
                         max_features=config.max_features or 2000, threads=config.threads, log=log,
                         precision=config.precision,

@@ -83,7 +83,7 @@ def localizer_options() -> argparse.ArgumentParser:
 
 
 def _pose7(text: str):
-    from ..core.errors import InputError
+    """'tx ty tz qx qy qz qw' -> the same 7 numbers, the quaternion normalised (argparse type)."""
     from ..core.geometry import parse_pose7, quat_from_R
     try:
         T = parse_pose7(text, "--camera-in-body")

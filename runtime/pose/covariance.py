@@ -130,7 +130,8 @@ KINDS = ("refined", "features", "depth")
 
 def pose_kind(method: str, disagreement) -> str:
     """Which calibration a pose takes: ``depth`` (the depth-only fallback), ``refined`` (a feature
-    pose that the depth refinement also fitted: it has a disagreement), else ``features``."""
+    pose the depth refinement ran on, so that it has a disagreement, whether the refined pose or
+    the colour's was reported), else ``features``."""
     if method == "icp":
         return "depth"
     return "refined" if disagreement is not None else "features"
