@@ -34,6 +34,15 @@ def cmd_info(a) -> int:
     posed = sum(f.pose is not None for f in src)
     span = (src[n - 1].timestamp - src[0].timestamp) if n else 0.0
     print(f"{src.root}")
+    bag = src.root / "bag.json"
+    if bag.is_file():                   # a ROS 2 bag, read into this folder (io.rosbag)
+        import json
+        info = json.loads(bag.read_text())
+        t = info.get("topics", {})
+        print(f"  ROS 2 bag     {info.get('bag')}: colour {t.get('color')}, depth {t.get('depth')}, camera info "
+              f"{t.get('camera_info')}; poses in {info.get('world_frame')!r} for {info.get('posed')} of "
+              f"{info.get('frames')} frames" + (f"; {info['unpaired']} colour images without depth"
+                                                 if info.get("unpaired") else ""))
     print(f"  layout        {src.layout}")
     print(f"  frames        {n}")
     print(f"  time span     {span:.3f} s")

@@ -139,7 +139,9 @@ def test_cli_to_bag_and_refusals(bags, tmp_path, capsys, monkeypatch):
     assert frames_main(["to-bag", str(demo / "query"), str(tmp_path / "b")]) == 2
     assert "exists" in capsys.readouterr().err
     assert frames_main(["info", str(tmp_path / "b"), "--pose-frames", "map"]) == 0
-    assert "frames        16" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "frames        16" in out and "ROS 2 bag" in out and "/camera/color/image_raw" in out
+    assert "poses in 'map' for 16 of 16 frames" in out
     # a bag whose image topics cannot be told apart, and a topic that is not there
     assert frames_main(["info", str(bags / "query-bag"), "--depth-topic", "/nope"]) == 2
     assert "--depth-topic /nope: not a sensor_msgs/Image topic" in capsys.readouterr().err
