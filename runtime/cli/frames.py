@@ -14,6 +14,7 @@ Wherever a frame directory is read, a ROS 2 bag folder may stand instead (docs/r
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 import numpy as np
@@ -36,7 +37,6 @@ def cmd_info(a) -> int:
     print(f"{src.root}")
     bag = src.root / "bag.json"
     if bag.is_file():                   # a ROS 2 bag, read into this folder (io.rosbag)
-        import json
         info = json.loads(bag.read_text())
         t = info.get("topics", {})
         print(f"  ROS 2 bag     {info.get('bag')}: colour {t.get('color')}, depth {t.get('depth')}, camera info "

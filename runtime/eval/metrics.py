@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from ..core.geometry import rotation_error_deg, translation_error
-from ..pose.covariance import CHI2_3_95
+from ..pose.covariance import CHI2_3_95, mahalanobis
 
 RETRIEVAL_T, RETRIEVAL_R = 0.30, 30.0
 
@@ -129,8 +129,8 @@ def covariance_coverage(records: list[dict], ground_truth: dict) -> dict:
         S = np.asarray(r["covariance"], np.float64).reshape(6, 6)
         e = T[:3, 3] - np.asarray(T_gt)[:3, 3]
         w = cv2.Rodrigues(T[:3, :3] @ np.asarray(T_gt)[:3, :3].T)[0].ravel()
-        inside_p.append(float(e @ np.linalg.solve(S[:3, :3], e)) <= CHI2_3_95)
-        inside_r.append(float(w @ np.linalg.solve(S[3:, 3:], w)) <= CHI2_3_95)
+        inside_p.append(float(mahalanobis(S[:3, :3], e)) <= CHI2_3_95)
+        inside_r.append(float(mahalanobis(S[3:, 3:], w)) <= CHI2_3_95)
     n = len(inside_p)
     return {"poses": n, "position": float(np.mean(inside_p)) if n else float("nan"),
             "rotation": float(np.mean(inside_r)) if n else float("nan")}

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from collections import deque
 from pathlib import Path
@@ -34,6 +33,7 @@ import numpy as np
 
 from ..core.errors import FrameError, InputError
 from ..core.geometry import interpolate_pose, inv_se3, tum_line
+from ..core.paths import cache_root
 from .ros_messages import (
     color_from_image,
     depth_to_millimetres,
@@ -57,9 +57,7 @@ def is_rosbag(path) -> bool:
 
 
 def default_bag_cache() -> Path:
-    base = os.environ.get("RELOC_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "rgbd-reloc")
-    return Path(base) / "bags"
+    return cache_root() / "bags"
 
 
 def _rosbags():

@@ -2,12 +2,12 @@
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 
 from ..core.choices import PRECISIONS
 from ..core.errors import InputError, MapError
 from ..core.log import emitter
+from ..core.paths import cache_root
 from ..core.progress import progress
 from ..features.factory import default_features, default_global
 from ..io.frames import open_frames
@@ -16,9 +16,7 @@ from .build import build_map
 
 
 def default_cache_dir() -> Path:
-    base = os.environ.get("RELOC_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "rgbd-reloc")
-    return Path(base) / "maps"
+    return cache_root() / "maps"
 
 
 def _fingerprint(root: Path) -> str:

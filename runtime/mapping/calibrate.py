@@ -288,42 +288,34 @@ def fit_covariance(raw: list, errors: list, median_depth: float, coverage: float
     ellipsoid volume. ``raw``: 6x6 raw covariances; ``errors``: (position error, rotation vector)
     pairs in the map frame; ``deltas``: each pose's disagreement of its two fits (or None), whose
     variance is added unscaled. Where nothing on the grid reaches it, the pair that covers most."""
-    from ..pose.covariance import CHI2_3_95, disagreement_variance
+    from ..pose.covariance import CHI2_3_95, disagreement_variance, mahalanobis
     C = np.array(raw, np.float64)
     D = np.array([disagreement_variance(d) for d in (deltas or [None] * len(C))], np.float64)
     E = np.array([e for e, _ in errors], np.float64)
     W = np.array([w for _, w in errors], np.float64)
 
-    def fit(block, V, floors):
-        best = None
-        for s in COVARIANCE_SCALES:
-            for f in floors:
-                S = s * C[:, block, block] + (D[:, block] + f)[:, :, None] * np.eye(3)
-                d2 = np.einsum("ni,ni->n", V, np.linalg.solve(S, V[..., None])[..., 0])
-                share = float(np.mean(d2 <= CHI2_3_95))
-                vol = float(np.median(np.linalg.det(S)))
-                key = (share < coverage, vol if share >= coverage else -share)
-                if best is None or key < best[0]:
-                    best = (key, s, f, share)
-        return best
+    def share(block, V, s, f):
+        S = s * C[:, block, block] + (D[:, block] + f)[:, :, None] * np.eye(3)
+        return float(np.mean(mahalanobis(S, V) <= CHI2_3_95)), float(np.median(np.linalg.det(S)))
 
-    pos = fit(slice(0, 3), E, [(r * median_depth) ** 2 for r in COVARIANCE_FLOORS_REL])
-    rot = fit(slice(3, 6), W, [np.radians(d) ** 2 for d in COVARIANCE_FLOORS_DEG])
-    # one scale for the whole matrix (its cross terms are the alignment's); the rotation's own fit
-    # decides only its floor, at that scale
-    s = pos[1]
-    S = s * C[:, 3:, 3:]
-    floor_r = rot[2]
-    for f in [np.radians(d) ** 2 for d in COVARIANCE_FLOORS_DEG]:
-        d2 = np.einsum("ni,ni->n", W, np.linalg.solve(S + (D[:, 3:] + f)[:, :, None] * np.eye(3), W[..., None])[..., 0])
-        if np.mean(d2 <= CHI2_3_95) >= coverage:
-            floor_r = f
-            break
-    d2r = np.einsum("ni,ni->n", W, np.linalg.solve(S + (D[:, 3:] + floor_r)[:, :, None] * np.eye(3),
-                                                   W[..., None])[..., 0])
-    return {"scale": s, "floor_m2": pos[2], "floor_rad2": float(floor_r),
-            "floor_rel": float(np.sqrt(pos[2]) / median_depth), "held_out_poses": len(C),
-            "inside_95_position": round(pos[3], 3), "inside_95_rotation": round(float(np.mean(d2r <= CHI2_3_95)), 3)}
+    # the position decides the scale (one for the whole matrix: its cross terms are the
+    # alignment's) and its floor; the rotation then takes the smallest floor that reaches the
+    # coverage at that scale (the largest where none does)
+    pos = slice(0, 3)
+    best = None
+    for s in COVARIANCE_SCALES:
+        for f in [(r * median_depth) ** 2 for r in COVARIANCE_FLOORS_REL]:
+            inside, vol = share(pos, E, s, f)
+            key = (inside < coverage, vol if inside >= coverage else -inside)
+            if best is None or key < best[0]:
+                best = (key, s, f, inside)
+    _, scale, floor_p, inside_p = best
+    rot = slice(3, 6)
+    floors_r = [np.radians(d) ** 2 for d in COVARIANCE_FLOORS_DEG]
+    floor_r = next((f for f in floors_r if share(rot, W, scale, f)[0] >= coverage), floors_r[-1])
+    return {"scale": scale, "floor_m2": floor_p, "floor_rad2": float(floor_r),
+            "floor_rel": float(np.sqrt(floor_p) / median_depth), "held_out_poses": len(C),
+            "inside_95_position": round(inside_p, 3), "inside_95_rotation": round(share(rot, W, scale, floor_r)[0], 3)}
 
 
 def calibrate_covariance(views: list, frames, intrinsics, extractor, conf, median_depth: float,

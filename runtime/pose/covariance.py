@@ -184,11 +184,8 @@ def in_body(cov: np.ndarray, T_wc: np.ndarray, T_cam_body: np.ndarray) -> np.nda
     return A @ np.asarray(cov, np.float64) @ A.T
 
 
-def mahalanobis_position(cov: np.ndarray, error: np.ndarray) -> float:
-    """e^T S^-1 e of a position error e (3,) under the position block of a 6x6 covariance."""
-    S = np.asarray(cov, np.float64)[:3, :3]
-    e = np.asarray(error, np.float64)
-    try:
-        return float(e @ np.linalg.solve(S, e))
-    except np.linalg.LinAlgError:
-        return float("inf")
+def mahalanobis(S: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """e^T S^-1 e of errors ``e`` (..., k) under covariances ``S`` (..., k, k), batched; compare it
+    with ``CHI2_3_95`` for a 3-vector inside the 95 % ellipsoid."""
+    e = np.asarray(e, np.float64)
+    return np.einsum("...i,...i->...", e, np.linalg.solve(np.asarray(S, np.float64), e[..., None])[..., 0])

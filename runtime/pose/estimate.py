@@ -65,7 +65,8 @@ class PoseEstimate:
     support: dict = field(default_factory=dict)    # keyframe name -> inlier count
     timings: dict = field(default_factory=dict)    # stage -> milliseconds
     details: dict = field(default_factory=dict)
-    # the 6x6 information of the evidence the pose was fitted on (``covariance``), uncalibrated
+    # the 6x6 information of the evidence the pose was fitted on (``covariance``), uncalibrated;
+    # None unless ok
     information: np.ndarray | None = None
     # the depth refinement's pose minus the features' (``covariance.disagreement_variance``)
     disagreement: np.ndarray | None = None
@@ -476,20 +477,15 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     kab = method == "kabsch"
     if conf.depth_check and kab and scene.usable:
         t0 = time.perf_counter()
-        dev = depth_evidence(query_depth, intr, cands, T if T_check is None else T_check, conf.icp, scene=scene)
+        dev = depth_evidence(query_depth, intr, cands, T if T_check is None else T_check, conf.icp, scene=scene,
+                             information=refined)
         base["timings"]["depth_check"] = (time.perf_counter() - t0) * 1e3
         if dev is not None:
             details.update({"depth_fitness": dev["fitness"], "depth_violation": dev["violation"],
                             "depth_rmse": dev["rmse"]})
-    if kab:
-        info, _ = point_information(Pc, Xw[inl], T)
-    else:
-        info, _ = pixel_information(Xw[inl], uv[inl], T, intr)
-    if refined and dev is not None:       # the refinement fitted the pose to the depth too
-        info = info + dev["information"]
     est = PoseEstimate(False, None, confidence=confidence, inliers=uniq, method=method, T_attempt=T,
                        inlier_ratio=ratio, rmse=rmse, spread=spread, support=support,
-                       details=details, information=info, **base)
+                       details=details, **base)
     min_inl = conf.min_inliers if kab else conf.pnp_min_inliers
     min_ratio = conf.min_inlier_ratio if kab else conf.pnp_min_inlier_ratio
     if uniq < min_inl:
@@ -517,4 +513,9 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     else:
         est.ok = True
         est.T_wc = T
+    if est.ok:                          # what the covariance is made of, for a reported pose only
+        est.information = (point_information(Pc, Xw[inl], T) if kab else pixel_information(Xw[inl], uv[inl], T,
+                                                                                              intr))[0]
+        if refined and dev is not None:     # the refinement fitted the pose to the depth too
+            est.information = est.information + dev["information"]
     return est

@@ -675,8 +675,10 @@ def refine_joint(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T_
 
 
 def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T: np.ndarray,
-                   conf: IcpConfig | None = None, scene: DepthQuery | None = None) -> dict | None:
-    """How well the query depth fits the candidates' depth at pose T (``evaluate`` at the finest level)."""
+                   conf: IcpConfig | None = None, scene: DepthQuery | None = None,
+                   information: bool = False) -> dict | None:
+    """How well the query depth fits the candidates' depth at pose T (``evaluate`` at the finest
+    level; with ``information`` its point-to-plane information too)."""
     conf = conf or IcpConfig()
     if query_depth is None:
         return None
@@ -687,4 +689,4 @@ def depth_evidence(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     src = _subsample(sc.points(conf.strides[-1]), conf.check_points, rng)
     if len(src) < 50:
         return None
-    return evaluate(src, sc.stack, T, conf.inlier_distance, _fs(conf), information=True)
+    return evaluate(src, sc.stack, T, conf.inlier_distance, _fs(conf), information=information)

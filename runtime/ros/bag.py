@@ -21,11 +21,11 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.geometry import inv_se3
 from ..io.frames import open_frames
-from ..pose.covariance import UNKNOWN_VARIANCE
 from .messages import (
     BODY_FRAME,
     MAP_FRAME,
     camera_info_msg,
+    covariance_or_unknown,
     image_msg,
     pose_with_covariance_stamped,
     rosbags_types,
@@ -125,15 +125,14 @@ def write_poses_bag(run_dir, out, storage: str = "sqlite3", map_frame: str = MAP
     records = [json.loads(line) for line in res.read_text().splitlines() if line.strip()]
     records = sorted((r for r in records if r.get("ok") and r.get("pose") is not None), key=lambda r: r["timestamp"])
     bag = _Bag(Path(out), storage)
-    unknown = np.eye(6) * UNKNOWN_VARIANCE
     try:
         for r in records:
             t = float(r["timestamp"])
-            cov = np.asarray(r.get("covariance", unknown), np.float64).reshape(6, 6)
+            cov = covariance_or_unknown(r.get("covariance"))
             bag.write(POSE_TOPIC, "geometry_msgs/msg/PoseWithCovarianceStamped",
                       pose_with_covariance_stamped(bag.types, np.asarray(r["pose"]), cov, t, map_frame), t)
             if r.get("body_pose") is not None:
-                bc = np.asarray(r.get("body_covariance", unknown), np.float64).reshape(6, 6)
+                bc = covariance_or_unknown(r.get("body_covariance"))
                 bag.write(BODY_POSE_TOPIC, "geometry_msgs/msg/PoseWithCovarianceStamped",
                           pose_with_covariance_stamped(bag.types, np.asarray(r["body_pose"]), bc, t, map_frame), t)
     finally:

@@ -23,6 +23,7 @@ from ..io.ros_messages import (  # noqa: F401  (re-exported: the adapter's whole
     matrix_from_transform,
     stamp_seconds,
 )
+from ..pose.covariance import UNKNOWN_VARIANCE
 
 MAP_FRAME = "map"
 BODY_FRAME = "base_link"
@@ -71,22 +72,24 @@ def header(types: MessageTypes, seconds: float, frame_id: str):
     return types("std_msgs/msg/Header")(stamp=time_msg(types, seconds), frame_id=str(frame_id))
 
 
-def pose_msg(types: MessageTypes, T: np.ndarray):
-    """A 4x4 as ``geometry_msgs/Pose``."""
+def _xyz_quaternion(types: MessageTypes, T: np.ndarray, vector: str):
+    """(``vector`` message of T's translation, Quaternion of its rotation)."""
     T = np.asarray(T, np.float64)
     q = quat_from_R(T[:3, :3])
-    return types("geometry_msgs/msg/Pose")(
-        position=types("geometry_msgs/msg/Point")(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-        orientation=types("geometry_msgs/msg/Quaternion")(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+    return (types(vector)(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+            types("geometry_msgs/msg/Quaternion")(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+
+
+def pose_msg(types: MessageTypes, T: np.ndarray):
+    """A 4x4 as ``geometry_msgs/Pose``."""
+    p, q = _xyz_quaternion(types, T, "geometry_msgs/msg/Point")
+    return types("geometry_msgs/msg/Pose")(position=p, orientation=q)
 
 
 def transform_msg(types: MessageTypes, T: np.ndarray):
     """A 4x4 as ``geometry_msgs/Transform``."""
-    T = np.asarray(T, np.float64)
-    q = quat_from_R(T[:3, :3])
-    return types("geometry_msgs/msg/Transform")(
-        translation=types("geometry_msgs/msg/Vector3")(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-        rotation=types("geometry_msgs/msg/Quaternion")(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+    t, q = _xyz_quaternion(types, T, "geometry_msgs/msg/Vector3")
+    return types("geometry_msgs/msg/Transform")(translation=t, rotation=q)
 
 
 def pose_with_covariance_stamped(types: MessageTypes, T: np.ndarray, covariance, seconds: float,
@@ -118,17 +121,18 @@ def result_messages(types: MessageTypes, result, seconds: float, map_frame: str 
     Empty when the frame was not localized."""
     if not result.ok:
         return {}
-    out = {"camera": pose_with_covariance_stamped(types, result.pose, _cov(result.covariance), seconds, map_frame)}
+    out = {"camera": pose_with_covariance_stamped(types, result.pose, covariance_or_unknown(result.covariance),
+                                                  seconds, map_frame)}
     if result.body_pose is not None:
-        out["body"] = pose_with_covariance_stamped(types, result.body_pose, _cov(result.body_covariance), seconds,
-                                                   map_frame)
+        out["body"] = pose_with_covariance_stamped(types, result.body_pose,
+                                                   covariance_or_unknown(result.body_covariance), seconds, map_frame)
     return out
 
 
-def _cov(c):
-    # a pose without a covariance says "unknown" on every axis rather than "exact"
-    from ..pose.covariance import UNKNOWN_VARIANCE
-    return np.eye(6) * UNKNOWN_VARIANCE if c is None else np.asarray(c, np.float64)
+def covariance_or_unknown(c) -> np.ndarray:
+    """A 6x6 covariance (a 36-list too), or for a pose without one "unknown" on every axis
+    (``UNKNOWN_VARIANCE``) rather than "exact"."""
+    return np.eye(6) * UNKNOWN_VARIANCE if c is None else np.asarray(c, np.float64).reshape(6, 6)
 
 
 def image_msg(types: MessageTypes, img: np.ndarray, seconds: float, frame_id: str, encoding: str | None = None):

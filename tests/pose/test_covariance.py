@@ -11,7 +11,7 @@ from rgbd_reloc.runtime.pose.covariance import (
     calibrated,
     disagreement_variance,
     in_body,
-    mahalanobis_position,
+    mahalanobis,
     plane_information,
     point_information,
     raw_covariance,
@@ -112,7 +112,7 @@ def test_calibration_terms():
     big = calibrated(np.eye(6) * UNKNOWN_VARIANCE, cal)
     assert np.all(np.diag(big) <= UNKNOWN_VARIANCE * (1 + 1e-9))
     e = np.array([0.01, 0.0, 0.0])
-    assert abs(mahalanobis_position(np.diag([1e-4] * 6), e) - 1.0) < 1e-9
+    assert abs(mahalanobis(np.diag([1e-4] * 6)[:3, :3], e) - 1.0) < 1e-9
     assert CHI2_3_95 > 7.8
 
 
