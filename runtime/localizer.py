@@ -117,6 +117,27 @@ def _six_digits(cov) -> list[float]:
 MAX_MEDIAN_DEPTH_M = 100.0
 
 
+# A query colour image whose structure (``retrieval.alpha.query_stats``: the grey levels' standard
+# deviation over 16x16-pixel cells) is below this many grey levels is blank: nothing in it can be
+# matched, and the depth-only pose is tried straight away. A quarter of the 8-bit quantum; the
+# darkest lit protocol's images (-black) have 1.4 and more, a blind camera's (-nocolor) 0.07
+# (BENCHMARKS.md, "Session 9").
+BLANK_CONTRAST = 0.25
+# ... and one whose pixels, every 8th in each direction, span more than this many grey levels is
+# not blank whatever its cells average to (a cheap look before the statistic)
+BLANK_SPREAD = 32
+
+
+def blank_colour(color_bgr: np.ndarray) -> bool:
+    """Whether a colour image is blank: structure (``query_stats`` contrast) under ``BLANK_CONTRAST``.
+    A strided look first: an image whose pixels spread over more than ``BLANK_SPREAD`` grey levels
+    is not blank, and the full statistic (0.9 ms at 640x480) is made only for the others."""
+    sample = np.asarray(color_bgr)[::8, ::8]
+    if int(sample.max()) - int(sample.min()) > BLANK_SPREAD:
+        return False
+    return query_stats(color_bgr, None)["contrast"] < BLANK_CONTRAST
+
+
 class Localizer:
     """Relocalizes RGB-D frames in one map. Build with ``from_map``; call ``localize`` per frame."""
 
@@ -298,8 +319,10 @@ class Localizer:
         return depth if depth.any() else None
 
     def _timed_features(self, color):
+        """The local features of a colour image and the milliseconds they took; None for a blank
+        image (``blank_colour``), which is not matched."""
         t = time.perf_counter()
-        feats = self.extractor(color)
+        feats = None if blank_colour(color) else self.extractor(color)
         return feats, (time.perf_counter() - t) * 1e3
 
     def _submit(self, fn, *args):
@@ -421,6 +444,13 @@ class Localizer:
         t = time.perf_counter()
         est = estimate_pose(feats, depth, intr, views, conf, scene=scene, executor=self._worker, deadline=deadline)
         tm["pose"] = (time.perf_counter() - t) * 1e3
+        if feats is None:
+            # a colour image with no structure (a covered or blind camera, the lights off): nothing was
+            # extracted or matched, the pose is the depth's alone
+            why = f"colour image blank (contrast {stats['contrast']:.2f} < {BLANK_CONTRAST:g} grey levels): not matched"
+            est.details["colour"] = why
+            if not est.ok:
+                est.reason = f"{why}; {est.reason}"
         for k, v in (getattr(est, "timings", None) or {}).items():
             tm[f"pose.{k}"] = float(v)
         tm["total"] = (time.perf_counter() - t_all) * 1e3
@@ -449,6 +479,8 @@ def _decision(est, conf: PoseConfig) -> dict:
     if "refine_why" in det:
         d["refined"] = bool(det.get("icp_refined"))
         d["refinement"] = det["refine_why"]
+    if "colour" in det:
+        d["colour"] = det["colour"]
     if est.method == "icp":
         d["depth_only"] = {k: det[k] for k in ("fitness", "rmse", "violation", "constraint", "constraint_rot",
                                                 "agreeing", "rival_margin") if k in det}

@@ -186,6 +186,39 @@ def test_parallel_stages_give_the_sequential_answers(kitchen):
     assert par._worker is None
 
 
+def test_a_blank_colour_image_goes_to_the_depth_alone(kitchen):
+    """A colour image without structure (a blind camera's sensor noise, grey-level deviation well
+    under a quarter level) is not matched: the pose is the depth-only one, the one the pose stage
+    gives when told to use depth alone, and results.jsonl says why."""
+    from rgbd_reloc.runtime.localizer import BLANK_CONTRAST, blank_colour
+    src, path = kitchen
+    rng = np.random.default_rng(0)
+    loc = Localizer.from_map(path, alpha="auto", topk=3)
+    depth_only = Localizer.from_map(path, alpha="auto", topk=3, pose=replace(loc.config.pose, method="icp"))
+    try:
+        for i in QUERY_IDX[:3]:
+            q = src[i]
+            color, depth = q.rgbd()
+            noise = (2.0 + rng.normal(0.0, 0.4, color.shape)).clip(0, 255).astype(np.uint8)
+            r = loc.localize(noise, depth, q.intrinsics)
+            assert r.query_stats["contrast"] < BLANK_CONTRAST
+            assert blank_colour(noise) and r.method == "icp" and "blank" in r.decision["colour"]
+            ref = depth_only.localize(noise, depth, q.intrinsics)
+            assert r.ok == ref.ok and r.retrieved == ref.retrieved
+            if r.ok:
+                np.testing.assert_allclose(r.pose, ref.pose, atol=SAME_POSE_ATOL)
+            else:
+                assert r.reason.startswith("colour image blank") and ref.reason in r.reason
+            # the same frame in colour is matched as ever, and so is it darkened to a few grey levels
+            lit = loc.localize(color, depth, q.intrinsics)
+            assert lit.method == "kabsch" and "colour" not in lit.decision
+            dim = (color.astype(np.float32) * 0.03).round().astype(np.uint8)
+            assert not blank_colour(dim) and not blank_colour(color)
+    finally:
+        loc.close()
+        depth_only.close()
+
+
 def test_localize_frame_gives_localize_s_answers_and_times_the_decode(kitchen, tmp_path):
     """A Frame localized straight from disk (parallel: the worker decodes the colour and goes on to
     its features while the depth is decoded): the poses of localize() on the decoded arrays, with

@@ -124,13 +124,19 @@ def check_alpha(text: str) -> str:
     return text
 
 
-def run_dir_name(config: str, alpha) -> str:
-    return f"{config}-alpha-{alpha}"
+def run_dir_name(config: str, alpha, precision: str | None = None) -> str:
+    """A run's folder: the configuration and alpha, and the models' precision unless fp32 (the
+    folders of runs before there was a choice), so that a rerun resumes only its own kind of run."""
+    return f"{config}-alpha-{alpha}" + ("" if (precision or "fp32") == "fp32" else f"-{precision}")
 
 
 def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"), alpha="0.5",
-              cache_dir=None, threads: int | None = None, limit: int | None = None, log=None) -> list[dict]:
+              cache_dir=None, threads: int | None = None, limit: int | None = None, log=None,
+              precision: str | None = None) -> list[dict]:
     """Run each configuration on each protocol; one row per (protocol, configuration).
+
+    ``precision``: the ONNX model variants the maps are built with and the queries run by (None:
+    fp32), so that two variants are compared on the same frames.
 
     A protocol that cannot run (a missing folder, a map that cannot be built) gives rows with its
     ``error`` and the suite goes on with the next.
@@ -143,19 +149,19 @@ def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"
     rows = []
     for p in protocols:
         try:
-            mpath = resolve_map(p.map, None, None, cache, threads=threads, log=log)
+            mpath = resolve_map(p.map, None, None, cache, threads=threads, log=log, precision=precision)
         except (RelocError, OSError) as e:
             log(f"{p.name}: {e}")
             rows += [{"protocol": p.name, "config": c, "error": str(e)} for c in configs]
             continue
         for c in configs:
-            run = out / p.name / run_dir_name(c, alpha)
+            run = out / p.name / run_dir_name(c, alpha, precision)
             log(f"{p.name}: {c} (alpha {alpha}) -> {run}")
-            row = {"protocol": p.name, "config": c, "alpha": alpha, "map": str(p.map), "query": str(p.query),
-                   "out": str(run)}
+            row = {"protocol": p.name, "config": c, "alpha": alpha, "models": precision or "fp32",
+                   "map": str(p.map), "query": str(p.query), "out": str(run)}
             try:
                 s = run_queries(p.query, mpath, run, alpha=alpha, pose=c, cache_dir=cache, threads=threads,
-                                limit=limit, log=log)
+                                limit=limit, log=log, precision=precision)
             except (RelocError, OSError) as e:
                 log(f"{p.name}: {c}: {e}")
                 rows.append({**row, "error": str(e)})

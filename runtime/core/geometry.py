@@ -321,31 +321,49 @@ def ransac_kabsch(P: np.ndarray, Q: np.ndarray, threshold: float = 0.05, confide
         return None
     rng = np.random.default_rng(seed)
     thr2 = threshold * threshold
-    # Hypotheses are scored in float32 (residuals of metres to ~0.1 um), as one matrix product per
-    # batch: 3.5x faster than float64 and 14x faster than the einsum it replaced, 1000 points x 64.
-    P32, Q32 = P.astype(np.float32), Q.T.astype(np.float32)[:, None, :]
+    # hypotheses are scored as one matrix product per group of batches (``_Residuals``)
+    res = _Residuals(P, Q)
     best_count, best_R, best_t = 0, None, None
     needed, it = float(max_iterations), 0
-    while it < min(needed, max_iterations) or it < min_iterations:
-        if it >= max_iterations:
-            break
-        b = int(min(batch, max_iterations - it))
-        idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(b)]) if n < 16 else \
-            _three_distinct(rng, n, b)
+
+    def going_on() -> bool:
+        return (it < min(needed, max_iterations) or it < min_iterations) and it < max_iterations
+
+    # After a first batch, the batches go in groups of as many as the best hypothesis so far says
+    # are still needed (at most GROUP_MAX): a group's samples are drawn as the batches one by one
+    # would draw them and scored together (fewer, larger array operations), then taken batch by
+    # batch in order, stopping where the batches one by one would have stopped. The result is the
+    # same as batch by batch; a better hypothesis found within a group wastes the rest of it.
+    group = 1
+    while going_on():
+        sizes, j = [], it
+        while len(sizes) < group and j < max_iterations:
+            sizes.append(int(min(batch, max_iterations - j)))
+            j += sizes[-1]
+        idx = np.concatenate([np.stack([rng.choice(n, 3, replace=False) for _ in range(b)]) if n < 16 else
+                              _three_distinct(rng, n, b) for b in sizes])
         Ps, Qs = P[idx], Q[idx]
         # Skip degenerate (nearly collinear) samples: the smallest triangle height below min_spread.
         area2 = np.linalg.norm(np.cross(Ps[:, 1] - Ps[:, 0], Ps[:, 2] - Ps[:, 0]), axis=1)
         longest = np.max(np.linalg.norm(Ps - np.roll(Ps, 1, axis=1), axis=2), axis=1)
         ok = area2 > min_spread * np.maximum(longest, 1e-12)
-        it += b
-        if not ok.any():
-            continue
-        R, t = _kabsch_batch(Ps[ok], Qs[ok])
-        counts = _count_inliers(R, t, P32, Q32, thr2)
-        k = int(np.argmax(counts))
-        if counts[k] > best_count:
-            best_count, best_R, best_t = int(counts[k]), R[k], t[k]
-            needed = ransac_iterations(best_count / n, confidence)
+        if ok.any():
+            R, t = _kabsch_batch(Ps[ok], Qs[ok])
+            counts = res.inliers(R, t, thr2)
+        # the ok samples of each batch: a slice of the scored ones
+        ends = np.cumsum(ok)[np.cumsum(sizes) - 1]
+        for q, b in enumerate(sizes):
+            if q and not going_on():
+                break
+            it += b
+            lo, hi = (int(ends[q - 1]) if q else 0), int(ends[q])
+            if hi == lo:
+                continue
+            k = lo + int(np.argmax(counts[lo:hi]))
+            if counts[k] > best_count:
+                best_count, best_R, best_t = int(counts[k]), R[k], t[k]
+                needed = ransac_iterations(best_count / n, confidence)
+        group = int(min(max(math.ceil((min(needed, max_iterations) - it) / batch), 1), GROUP_MAX))
     if best_R is None or best_count < 3:
         return None
     R, t = best_R, best_t
@@ -364,15 +382,38 @@ def ransac_kabsch(P: np.ndarray, Q: np.ndarray, threshold: float = 0.05, confide
     return RansacResult(R, t, inl, it, float(np.sqrt((r * r).sum(1).mean())))
 
 
-def _count_inliers(R: np.ndarray, t: np.ndarray, P32: np.ndarray, Qt32: np.ndarray, thr2: float) -> np.ndarray:
-    """Inliers of each of B hypotheses (R (B,3,3), t (B,3)): points P32 (n,3) float32 whose
-    residual to Qt32 ((3, 1, n), the targets by coordinate) is under sqrt(thr2)."""
-    B = len(R)
-    pc = (R.transpose(1, 0, 2).reshape(3 * B, 3).astype(np.float32) @ P32.T).reshape(3, B, -1)
-    pc += t.T.astype(np.float32)[:, :, None]
-    pc -= Qt32
-    pc *= pc
-    return ((pc[0] + pc[1] + pc[2]) < thr2).sum(1)
+# Batches of hypotheses that ``ransac_kabsch`` scores together at most: 256 hypotheses, whose squared
+# residuals against 2000 correspondences (4 MB) still sit in a core's cache (BENCHMARKS.md, "Session 9").
+GROUP_MAX = 4
+
+
+class _Residuals:
+    """Squared residuals |R p + t - q|^2 of many hypotheses against one set of correspondences, as
+    one matrix product: with p and q centred, the square expands into a bilinear form of the
+    rotation, a linear one of the translation and constants, so a (B, 15) coefficient matrix times a
+    (15, n) table of the correspondences' products gives all B x n of them (float64: the expansion
+    cancels terms of the scene's size, and the product is small). Faster than forming the B x n x 3
+    residual vectors (BENCHMARKS.md, "Session 9"); the same inliers but for residuals within rounding
+    of the threshold."""
+
+    def __init__(self, P: np.ndarray, Q: np.ndarray):
+        self.cp, self.cq = P.mean(0), Q.mean(0)
+        p, q = P - self.cp, Q - self.cq
+        self.F = np.concatenate([(q[:, :, None] * p[:, None, :]).reshape(-1, 9), p, q], axis=1).T.copy()
+        self.base = (p * p).sum(1) + (q * q).sum(1)
+
+    def inliers(self, R: np.ndarray, t: np.ndarray, thr2: float) -> np.ndarray:
+        """Inliers of each of B hypotheses (R (B, 3, 3), t (B, 3)): residuals under sqrt(thr2)."""
+        B = len(R)
+        tc = np.einsum("bij,j->bi", R, self.cp) + t - self.cq        # the translation between the centred sets
+        C = np.empty((B, 15))
+        C[:, :9] = -2.0 * R.reshape(B, 9)
+        C[:, 9:12] = 2.0 * np.einsum("bji,bj->bi", R, tc)
+        C[:, 12:] = -2.0 * tc
+        r2 = C @ self.F
+        r2 += self.base
+        r2 += (tc * tc).sum(1)[:, None]
+        return (r2 < thr2).sum(1)
 
 
 def _three_distinct(rng: np.random.Generator, n: int, b: int) -> np.ndarray:

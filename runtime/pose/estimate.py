@@ -355,6 +355,14 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
                             method=method, **base)
     if "pnp" in conf.refine and inl.sum() >= 6:
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
+    counted = _inlier_stats(T, inl, qi, Xw, method, lifted, conf)
+    if _count_refusal(counted, rmse, method, conf):
+        # refused whatever the depth says (the counts, the spread and the residual do not change
+        # with the depth refinement): neither the refinement nor the depth check runs
+        est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
+                    counted=counted, check_depth=False)
+        est.details["early_exit"] = int(solved is not None)
+        return est
     refined = {}
     T_depth = None          # the pose that fits the query depth: what the depth check tests
     if ("icp" in conf.refine or "joint" in conf.refine) and method == "kabsch" and scene.usable:
@@ -388,7 +396,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if conf.depth_check and method == "kabsch" and scene.usable:
         deadline.check("the depth check")
     est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
-                T_check=T_depth, refined=bool(refined.get("icp_refined")))
+                T_check=T_depth, refined=bool(refined.get("icp_refined")), counted=counted)
     est.details.update(refined)
     est.disagreement = refined.get("icp_delta")
     est.details["early_exit"] = int(solved is not None)
@@ -456,18 +464,59 @@ def _refined_pose(T_feat, T_ref, Xw, uv, intr: Intrinsics, conf: PoseConfig):
     return T_feat, {**out, "refine_why": why}
 
 
-def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf: PoseConfig, base,
-          scene: DepthQuery, T_check=None, refined: bool = False) -> PoseEstimate:
-    """The gate (module doc). ``T_check``: the pose that fits the query depth (its ICP refinement)
-    for the depth check, when it differs from the reported ``T``; None: ``T``. ``refined``: the
-    reported pose is the depth refinement's (its information then includes the depth's)."""
+@dataclass
+class _Counted:
+    """What the gate counts of an inlier set, before any depth evidence (``_inlier_stats``)."""
+    uniq: int                  # unique query keypoints among the inliers
+    ratio: float               # ... over those among all correspondences
+    Pc: np.ndarray             # the inliers in the query camera's frame
+    spread: float              # ``inlier_spread`` of Pc (metres)
+    min_spread: float          # the spread the inliers' range asks for
+    at_range: float            # the inliers' median range over ``conf.ref_depth``
+
+
+def _inlier_stats(T, inl, qi, Xw, method, lifted, conf: PoseConfig) -> _Counted:
     uniq = int(len(np.unique(qi[inl])))
     ratio = uniq / max(len(np.unique(qi)), 1)
     Pc = lifted[0][qi[inl]] if method == "kabsch" else transform(inv_se3(T), Xw[inl])
-    spread = inlier_spread(Pc)
     # the spread the inliers' range asks for (min_spread holds at ref_depth)
     at_range = float(np.median(Pc[:, 2])) / conf.ref_depth if len(Pc) else 1.0
     min_spread = (conf.min_spread if method == "kabsch" else conf.pnp_min_spread) * at_range
+    return _Counted(uniq, ratio, Pc, inlier_spread(Pc), min_spread, at_range)
+
+
+def _count_refusal(c: _Counted, rmse: float, method: str, conf: PoseConfig) -> str:
+    """The gate's reason to refuse an inlier set on its counts, spread and residual alone (no depth
+    evidence, nothing the depth refinement changes), or "" when these pass."""
+    kab = method == "kabsch"
+    min_inl = conf.min_inliers if kab else conf.pnp_min_inliers
+    min_ratio = conf.min_inlier_ratio if kab else conf.pnp_min_inlier_ratio
+    if c.uniq < min_inl:
+        return f"low inliers ({c.uniq} < {min_inl})"
+    if conf.gate == "inliers":
+        return ""
+    if c.ratio < min_ratio:
+        return f"low inlier ratio ({c.ratio:.2f} < {min_ratio:.2f})"
+    if c.spread < c.min_spread:
+        return f"inliers too concentrated ({c.spread:.3f} m < {c.min_spread:.3f} m)"
+    if kab and not rmse <= conf.max_rmse:
+        return f"high residual ({rmse * 100:.1f} cm > {conf.max_rmse * 100:.1f} cm)"
+    if not kab and not rmse <= conf.pnp_max_rmse_px:
+        return f"high reprojection error ({rmse:.1f} px > {conf.pnp_max_rmse_px:.1f} px)"
+    return ""
+
+
+def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf: PoseConfig, base,
+          scene: DepthQuery, T_check=None, refined: bool = False, counted: _Counted | None = None,
+          check_depth: bool = True) -> PoseEstimate:
+    """The gate (module doc). ``T_check``: the pose that fits the query depth (its ICP refinement)
+    for the depth check, when it differs from the reported ``T``; None: ``T``. ``refined``: the
+    reported pose is the depth refinement's (its information then includes the depth's).
+    ``counted``: ``_inlier_stats`` of these inliers, when already made; ``check_depth`` False: no
+    depth check (for an inlier set ``_count_refusal`` refuses anyway)."""
+    cnt = counted if counted is not None else _inlier_stats(T, inl, qi, Xw, method, lifted, conf)
+    uniq, ratio, Pc, spread, min_spread, at_range = (cnt.uniq, cnt.ratio, cnt.Pc, cnt.spread, cnt.min_spread,
+                                                     cnt.at_range)
     support_idx, counts = np.unique(ci[inl], return_counts=True)
     support = {cands[c].name: int(k) for c, k in zip(support_idx, counts)}
     d_kf, a_kf = _keyframe_agreement(T, cands, support_idx)
@@ -475,7 +524,7 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf, "inlier_range": at_range * conf.ref_depth}
     dev = None
     kab = method == "kabsch"
-    if conf.depth_check and kab and scene.usable:
+    if conf.depth_check and kab and scene.usable and check_depth:
         t0 = time.perf_counter()
         dev = depth_evidence(query_depth, intr, cands, T if T_check is None else T_check, conf.icp, scene=scene,
                              information=refined)
@@ -486,21 +535,12 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     est = PoseEstimate(False, None, confidence=confidence, inliers=uniq, method=method, T_attempt=T,
                        inlier_ratio=ratio, rmse=rmse, spread=spread, support=support,
                        details=details, **base)
-    min_inl = conf.min_inliers if kab else conf.pnp_min_inliers
-    min_ratio = conf.min_inlier_ratio if kab else conf.pnp_min_inlier_ratio
-    if uniq < min_inl:
-        est.reason = f"low inliers ({uniq} < {min_inl})"
+    refusal = _count_refusal(cnt, rmse, method, conf)
+    if refusal:
+        est.reason = refusal
     elif conf.gate == "inliers":
         est.ok = True
         est.T_wc = T
-    elif ratio < min_ratio:
-        est.reason = f"low inlier ratio ({ratio:.2f} < {min_ratio:.2f})"
-    elif spread < min_spread:
-        est.reason = f"inliers too concentrated ({spread:.3f} m < {min_spread:.3f} m)"
-    elif method == "kabsch" and not rmse <= conf.max_rmse:
-        est.reason = f"high residual ({rmse * 100:.1f} cm > {conf.max_rmse * 100:.1f} cm)"
-    elif method == "pnp" and not rmse <= conf.pnp_max_rmse_px:
-        est.reason = f"high reprojection error ({rmse:.1f} px > {conf.pnp_max_rmse_px:.1f} px)"
     elif d_kf > conf.max_keyframe_distance or a_kf > conf.max_keyframe_angle:
         est.reason = (f"pose disagrees with its supporting keyframes ({d_kf:.2f} m, {a_kf:.0f} deg from "
                       f"the nearest)")

@@ -22,7 +22,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 STAGES = ("decode", "global_rgb", "retrieval", "views", "pose_prep", "local_features",
-          "local_features_wait", "pose", "pose.match")
+          "local_features_wait", "pose", "pose.match", "pose.kabsch", "pose.refine", "pose.icp")
 
 
 def load_ref(commit: str, root: Path):
@@ -34,7 +34,7 @@ def load_ref(commit: str, root: Path):
                              capture_output=True).stdout
     subprocess.run(["tar", "-x", "-C", str(pkg)], input=archive, check=True)
     sys.path.insert(0, str(root))
-    import rgbd_ref.runtime.frames as frames
+    import rgbd_ref.runtime.io.frames as frames
     import rgbd_ref.runtime.localizer as localizer
     return localizer, frames
 
@@ -76,11 +76,15 @@ def main(argv=None) -> int:
                        and translation_error(res[k][i][0].pose, frames["work"][i].pose) <= 0.05
                        and rotation_error_deg(res[k][i][0].pose, frames["work"][i].pose) <= 5.0)
             name = f"{k} ({args.ref})" if k == "ref" else "work tree"
-            print(f"{name}: total median {np.median(total):.2f} ms, p90 {np.percentile(total, 90):.1f}; {med}")
+            print(f"{name}: total median {np.median(total):.2f} ms, mean {np.mean(total):.1f}, "
+                  f"p90 {np.percentile(total, 90):.1f}, max {np.max(total):.1f}; {med}")
             print(f"   full success {good} / {len(sel)}, reported {sum(res[k][i][0].ok for i in sel)}")
         ratio = [np.median([o.timings["total"] for o in res["ref"][i]])
                  / np.median([o.timings["total"] for o in res["work"][i]]) for i in sel]
         print(f"ref / work tree per query: median {np.median(ratio):.3f}x")
+        same = sum(1 for i in sel for a, b in zip(res["ref"][i], res["work"][i])
+                   if a.ok == b.ok and (a.pose is None or np.array_equal(a.pose, b.pose)))
+        print(f"identical answers: {same} of {len(sel) * args.rounds}")
         for loc in locs.values():
             getattr(loc, "close", lambda: None)()
     return 0

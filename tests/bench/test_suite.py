@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from rgbd_reloc.runtime.cli.bench import main as bench_main
 from rgbd_reloc.runtime.core import geometry as g
 from rgbd_reloc.runtime.eval.metrics import evaluate
 from rgbd_reloc.runtime.io.frames import open_frames
+from rgbd_reloc.runtime.map.format import load_map
 
 WALKS = ("loop", "fast", "rotation")
 
@@ -201,6 +203,25 @@ def test_bench_suite_runs_both_configs(suite, tmp_path, capsys):
     results = [json.loads(line) for line in (run / "results.jsonl").read_text().splitlines()]
     direct = evaluate(results, {f.name: f.pose for f in q if f.index % 2 == 0})
     assert t["trusted_full"] == direct["success_5cm_5deg"]
+
+
+def test_bench_suite_runs_another_precision_apart(suite, tmp_path, capsys):
+    """--precision int8: the maps are built with the int8 models and the queries run by them, into
+    run folders named with the precision, so that a later fp32 run into the same --out does not
+    resume them."""
+    rc = bench_main(["suite", str(suite), "--protocols", "desk-fast", "--configs", "default", "--limit", "2",
+                     "--precision", "int8", "--threads", "1", "--cache-dir", str(tmp_path / "cache"),
+                     "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "rows.json")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "models int8" in out
+    info = json.loads((tmp_path / "rows.json").read_text())
+    (row,) = info["suite"]
+    assert info["precision"] == "int8" and row["models"] == "int8" and row["queries"] == 2
+    run = tmp_path / "runs" / "desk-fast" / "default-alpha-0.5-int8"
+    assert Path(row["out"]) == run and json.loads((run / "run.json").read_text())["precision"] == "int8"
+    (built,) = [p for p in (tmp_path / "cache").iterdir() if (p / "header.json").is_file()]
+    assert "-int8-" in built.name and load_map(built).precision == "int8"
 
 
 def test_cli_suite_and_errors(tmp_path, capsys):

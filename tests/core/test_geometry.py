@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from rgbd_reloc.runtime.core import geometry
 from rgbd_reloc.runtime.core.camera import Intrinsics
 from rgbd_reloc.runtime.core.geometry import (
     R_from_quat,
@@ -156,6 +157,64 @@ def test_ransac_is_seeded_and_fails_cleanly():
     b = ransac_kabsch(P, Q, threshold=0.01, seed=7)
     assert (a is None and b is None) or np.array_equal(a.inliers, b.inliers)
     assert ransac_kabsch(P[:2], Q[:2]) is None
+
+
+def _ransac_batch_by_batch(P, Q, threshold, confidence, max_iterations, seed, batch=64, min_iterations=10,
+                           min_spread=0.01):
+    """The hypothesis search of ransac_kabsch as its definition reads: one batch at a time, each
+    hypothesis's residual vectors formed in float64; (best count, iterations, best R, best t)."""
+    n = len(P)
+    rng = np.random.default_rng(seed)
+    best, best_R, best_t, needed, it = 0, None, None, float(max_iterations), 0
+    while (it < min(needed, max_iterations) or it < min_iterations) and it < max_iterations:
+        b = int(min(batch, max_iterations - it))
+        idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(b)]) if n < 16 else \
+            geometry._three_distinct(rng, n, b)
+        Ps, Qs = P[idx], Q[idx]
+        area2 = np.linalg.norm(np.cross(Ps[:, 1] - Ps[:, 0], Ps[:, 2] - Ps[:, 0]), axis=1)
+        longest = np.max(np.linalg.norm(Ps - np.roll(Ps, 1, axis=1), axis=2), axis=1)
+        ok = area2 > min_spread * np.maximum(longest, 1e-12)
+        it += b
+        if not ok.any():
+            continue
+        R, t = geometry._kabsch_batch(Ps[ok], Qs[ok])
+        r = np.einsum("bij,nj->bni", R, P) + t[:, None, :] - Q[None]
+        counts = ((r * r).sum(2) < threshold ** 2).sum(1)
+        k = int(np.argmax(counts))
+        if counts[k] > best:
+            best, best_R, best_t = int(counts[k]), R[k], t[k]
+            needed = ransac_iterations(best / n, confidence)
+    return best, it, best_R, best_t
+
+
+@pytest.mark.parametrize("n,good,cap", [(12, 8, 2000), (300, 100, 2000), (900, 90, 2000), (2000, 400, 500),
+                                        (1500, 1300, 2000), (400, 120, 100)])
+def test_ransac_groups_of_batches_find_what_batch_by_batch_finds(n, good, cap):
+    """The batches scored in groups (and by the expanded residuals) draw the same samples, keep the
+    same best hypothesis and stop after the same number of iterations as one batch at a time."""
+    rng = np.random.default_rng(n + good)
+    P = rng.normal(size=(n, 3)) * 1.5 + [2.0, -1.0, 3.0]
+    R, t = rotvec_to_R([0.2, -0.4, 0.3]), np.array([0.5, 4.0, -1.0])
+    Q = P @ R.T + t + rng.normal(size=(n, 3)) * 0.6
+    Q[:good] = P[:good] @ R.T + t + rng.normal(size=(good, 3)) * 0.004
+    for seed in range(4):       # (300, 100) with seed 1 finds a better hypothesis within a group
+        _same_search(P, Q, cap, seed)
+
+
+def _same_search(P, Q, cap, seed):
+    res = ransac_kabsch(P, Q, threshold=0.03, confidence=0.9999, max_iterations=cap, seed=seed)
+    best, it, best_R, best_t = _ransac_batch_by_batch(P, Q, 0.03, 0.9999, cap, seed)
+    assert res.iterations == it, seed
+    inl = ((P @ best_R.T + best_t - Q) ** 2).sum(1) < 0.03 ** 2
+    assert int(inl.sum()) == best
+    # the refit starts from the same hypothesis, so it ends on the same inliers
+    for _ in range(2):
+        Rr, tr = kabsch(P[inl], Q[inl])
+        new = ((P @ Rr.T + tr - Q) ** 2).sum(1) < 0.03 ** 2
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    assert np.array_equal(res.inliers, inl), seed
 
 
 def test_rotation_error_of_a_slightly_non_orthonormal_matrix_is_zero_against_itself():
