@@ -332,12 +332,15 @@ def _associate(Pw: np.ndarray, st: _Stack, thr: float, proj=None):
     """Source indices, target points and normals of the projective associations closer than thr
     (a source point may associate in several keyframes)."""
     z, inside, pix = proj if proj is not None else st.project(Pw)
-    i = np.nonzero(inside)[1]
-    qn = st.PN[pix[inside]]
-    d = Pw[i] - qn[:, :3]
+    # gathers by ``take`` on flat indices: the same rows in the same order as boolean and fancy
+    # indexing, in half the time (BENCHMARKS.md, "Session 9")
+    flat = np.flatnonzero(inside)
+    i = flat % inside.shape[1]
+    qn = st.PN.take(pix.ravel().take(flat), axis=0)
+    d = Pw.take(i, axis=0) - qn[:, :3]
     close = np.einsum("ij,ij->i", d, d) < thr * thr       # False where the target normal is invalid
-    qn = qn[close]
-    return i[close], qn[:, :3], qn[:, 3:]
+    qn = qn.compress(close, axis=0)
+    return i.compress(close), qn[:, :3], qn[:, 3:]
 
 
 def _free_space(st: _Stack, proj, margin: float = 0.05, rel: float = 0.03):
@@ -373,13 +376,13 @@ def _gn_step(Pw: np.ndarray, assoc, huber: float, center: np.ndarray, zsrc: np.n
     idx, q, n = assoc
     if len(idx) == 0:
         return None, None, np.zeros(0)
-    p = Pw[idx]
+    p = Pw.take(idx, axis=0)                       # rows by ``take``: the same as Pw[idx], 4x faster
     r = np.einsum("ij,ij->i", p - q, n)
     J = _jacobian(p - center, n)
     a = np.abs(r)
     w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12))
     if zsrc is not None:
-        w = w * (depth_sigma(1.0) / depth_sigma(zsrc[idx])) ** 2
+        w = w * (depth_sigma(1.0) / depth_sigma(zsrc.take(idx))) ** 2
     Jw = J * w[:, None]
     H = Jw.T @ J
     g = Jw.T @ r
@@ -481,16 +484,17 @@ def evaluate(src_cam: np.ndarray, targets, T: np.ndarray, inlier_distance: float
     on_surface = np.zeros(n, bool)
     on_surface[idx] = True
     visible, violating = _free_space(st, proj, *free_space)
-    r = np.einsum("ij,ij->i", Pw[idx] - q, nrm)
+    Pa = Pw.take(idx, axis=0)                      # the associated points
+    r = np.einsum("ij,ij->i", Pa - q, nrm)
     center = Pw.mean(0) if n else np.zeros(3)
     _, H, _ = _gn_step(Pw, (idx, q, nrm), 1e9, center)
     constraint = constraint_rot = 0.0
-    info = plane_information(Pw[idx], nrm, r, T)[0] if information else None
+    info = plane_information(Pa, nrm, r, T)[0] if information else None
     if H is not None and len(r) > 0:
         constraint = float(np.linalg.eigvalsh(H[3:, 3:] / len(r))[0])
         # rotations, made dimensionless by the associated points' mean squared distance from the
         # centre: 0 for a rotation the geometry leaves free (about a plane's normal, a cylinder's axis)
-        L2 = float(np.mean(np.sum((Pw[idx] - center) ** 2, axis=1)))
+        L2 = float(np.mean(np.sum((Pa - center) ** 2, axis=1)))
         if L2 > 0:
             constraint_rot = float(np.linalg.eigvalsh(H[:3, :3] / (L2 * len(r)))[0])
     n_vis = int(visible.sum())
