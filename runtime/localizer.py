@@ -124,7 +124,7 @@ MAX_MEDIAN_DEPTH_M = 100.0
 # (BENCHMARKS.md, "Session 9").
 BLANK_CONTRAST = 0.25
 # ... and one whose pixels, every 8th in each direction, span more than this many grey levels is
-# not blank whatever its cells average to (a cheap look before the statistic)
+# taken as not blank without the statistic (a cheap look first; such an image is matched as ever)
 BLANK_SPREAD = 32
 
 

@@ -14,12 +14,12 @@ Wherever a frame directory is read, a ROS 2 bag folder may stand instead (docs/r
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numpy as np
 
 from ..core.errors import InputError
+from ..core.jsonfile import read_json
 from ..core.progress import progress
 from ..io.frames import convert, open_frames
 from .options import positive_int, run_cli, source_kwargs, source_options
@@ -37,7 +37,7 @@ def cmd_info(a) -> int:
     print(f"{src.root}")
     bag = src.root / "bag.json"
     if bag.is_file():                   # a ROS 2 bag, read into this folder (io.rosbag)
-        info = json.loads(bag.read_text())
+        info = read_json(bag)
         t = info.get("topics", {})
         print(f"  ROS 2 bag     {info.get('bag')}: colour {t.get('color')}, depth {t.get('depth')}, camera info "
               f"{t.get('camera_info')}; poses in {info.get('world_frame')!r} for {info.get('posed')} of "

@@ -382,8 +382,8 @@ def ransac_kabsch(P: np.ndarray, Q: np.ndarray, threshold: float = 0.05, confide
     return RansacResult(R, t, inl, it, float(np.sqrt((r * r).sum(1).mean())))
 
 
-# Batches of hypotheses that ``ransac_kabsch`` scores together at most: 256 hypotheses, whose squared
-# residuals against 2000 correspondences (4 MB) still sit in a core's cache (BENCHMARKS.md, "Session 9").
+# Batches of hypotheses that ``ransac_kabsch`` scores together at most: 256 hypotheses, 4 MB of squared
+# residuals against 2000 correspondences (a bound on the memory, not tuned; BENCHMARKS.md, "Session 9").
 GROUP_MAX = 4
 
 
