@@ -11,6 +11,10 @@ Two public checkpoint layouts load into this one module by an explicit key/shape
   ``descriptor.{0,1}.*``; each layer conv -> ReLU -> BatchNorm(eps 1e-3), the two 1x1 head layers
   conv -> BatchNorm without ReLU).
 The module's own parameter names are Magic Leap's, plus ``bn<name>`` BatchNorms for ``open``.
+A third layout, ``bn``, is the one ``reloc-train superpoint`` trains: conv -> BatchNorm -> ReLU,
+and the two 1x1 output layers plain convolutions. A BatchNorm on the output logits (``open``)
+holds every logit channel at the scale of its affine parameters, which Adam moves by about the
+learning rate per step: the dustbin's prior took thousands of steps to learn.
 """
 from __future__ import annotations
 
@@ -22,10 +26,26 @@ from torch import nn
 
 from .xfeat import depth_to_space
 
-ENCODER = [("1a", 1, 64), ("1b", 64, 64), ("2a", 64, 64), ("2b", 64, 64),
-           ("3a", 64, 128), ("3b", 128, 128), ("4a", 128, 128), ("4b", 128, 128)]
-HEADS = [("Pa", 128, 256, 3), ("Pb", 256, 65, 1), ("Da", 128, 256, 3), ("Db", 256, 256, 1)]
-LAYOUTS = ("magicleap", "open")
+# Channel widths (conv1, conv2, conv3, conv4, head, descriptor): the paper's, and the narrower
+# network the project trains on a 2-core CPU (about 7x less compute per pixel; BENCHMARKS.md,
+# "SuperPoint"). Both public checkpoints have the paper's.
+WIDTHS = {"paper": (64, 64, 128, 128, 256, 256), "cpu": (16, 32, 64, 64, 128, 256)}
+LAYOUTS = ("magicleap", "open", "bn")
+PUBLIC_LAYOUTS = ("magicleap", "open")
+OUTPUT_LAYERS = ("Pb", "Db")
+TRAINED_FORMAT = "rgbd-reloc-superpoint/1"      # the checkpoints reloc-train superpoint writes
+
+
+def layers(widths=WIDTHS["paper"]) -> tuple[list, list]:
+    """(encoder [(name, in, out)], heads [(name, in, out, kernel)]) for the given widths."""
+    c1, c2, c3, c4, ch, d = (int(v) for v in widths)
+    enc = [("1a", 1, c1), ("1b", c1, c1), ("2a", c1, c2), ("2b", c2, c2),
+           ("3a", c2, c3), ("3b", c3, c3), ("4a", c3, c4), ("4b", c4, c4)]
+    heads = [("Pa", c4, ch, 3), ("Pb", ch, 65, 1), ("Da", c4, ch, 3), ("Db", ch, d, 1)]
+    return enc, heads
+
+
+ENCODER, HEADS = layers()
 
 
 class SuperPoint(nn.Module):
@@ -33,30 +53,38 @@ class SuperPoint(nn.Module):
 
     output_names = ("keypoint_prob", "descriptors")
 
-    def __init__(self, layout: str = "magicleap"):
+    def __init__(self, layout: str = "magicleap", widths=WIDTHS["paper"]):
         super().__init__()
         if layout not in LAYOUTS:
             raise ValueError(f"unknown SuperPoint layout {layout!r}; one of {LAYOUTS}")
         self.layout = layout
-        bn = layout == "open"
-        for name, cin, cout in ENCODER:
+        self.trained: dict | None = None      # stage, conf, step of a reloc-train checkpoint
+        self.widths = tuple(int(v) for v in widths)
+        encoder, heads = layers(self.widths)
+        for name, cin, cout in encoder:
             setattr(self, f"conv{name}", nn.Conv2d(cin, cout, 3, padding=1))
-            if bn:
+            if self._has_bn(name):
                 setattr(self, f"bn{name}", nn.BatchNorm2d(cout, eps=1e-3))
-        for name, cin, cout, k in HEADS:
+        for name, cin, cout, k in heads:
             setattr(self, f"conv{name}", nn.Conv2d(cin, cout, k, padding=(k - 1) // 2))
-            if bn:
+            if self._has_bn(name):
                 setattr(self, f"bn{name}", nn.BatchNorm2d(cout, eps=1e-3))
+
+    def _has_bn(self, name: str) -> bool:
+        return self.layout == "open" or (self.layout == "bn" and name not in OUTPUT_LAYERS)
 
     def _layer(self, name: str, x: torch.Tensor, relu: bool = True) -> torch.Tensor:
         x = getattr(self, f"conv{name}")(x)
+        if self.layout == "bn" and self._has_bn(name):
+            x = getattr(self, f"bn{name}")(x)
         if relu:
             x = F.relu(x)
         if self.layout == "open":
             x = getattr(self, f"bn{name}")(x)
         return x
 
-    def forward(self, x: torch.Tensor):
+    def heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(detector logits B x 65 x H/8 x W/8, raw descriptors B x D x H/8 x W/8): what training uses."""
         if x.shape[1] == 3:   # RGB in [0, 1] -> gray (ITU-R 601 weights)
             w = torch.tensor([0.299, 0.587, 0.114], dtype=x.dtype).view(1, 3, 1, 1)
             x = (x * w).sum(1, keepdim=True)
@@ -64,9 +92,11 @@ class SuperPoint(nn.Module):
             x = self._layer(name, x)
             if name.endswith("b") and i < len(ENCODER) - 1:
                 x = F.max_pool2d(x, 2, 2)
-        logits = self._layer("Pb", self._layer("Pa", x), relu=False)
+        return self._layer("Pb", self._layer("Pa", x), relu=False), self._layer("Db", self._layer("Da", x), relu=False)
+
+    def forward(self, x: torch.Tensor):
+        logits, desc = self.heads(x)
         prob = depth_to_space(torch.softmax(logits, dim=1)[:, :64])
-        desc = self._layer("Db", self._layer("Da", x), relu=False)
         return prob, F.normalize(desc, p=2.0, dim=1)
 
 
@@ -92,7 +122,7 @@ def key_mapping(layout: str) -> dict[str, str]:
             for p in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked"):
                 out[f"{pre}.bn.{p}"] = f"bn{n}.{p}"
         return out
-    raise ValueError(f"unknown SuperPoint layout {layout!r}")
+    raise ValueError(f"unknown public SuperPoint layout {layout!r}; one of {PUBLIC_LAYOUTS}")
 
 
 def detect_layout(state_dict: dict) -> str:
@@ -127,7 +157,8 @@ def convert_state_dict(state_dict: dict, layout: str | None = None, source: str 
 
 
 def load_superpoint(weights, layout: str | None = None) -> SuperPoint:
-    """SuperPoint with a checkpoint in either public layout, loaded strictly, eval mode."""
+    """SuperPoint with a checkpoint in either public layout, or one ``reloc-train superpoint``
+    wrote (its own layout and widths), loaded strictly, eval mode."""
     path = Path(weights)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: SuperPoint weights not found")
@@ -135,6 +166,14 @@ def load_superpoint(weights, layout: str | None = None) -> SuperPoint:
         sd = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001
         raise ValueError(f"{path}: not a loadable torch state_dict ({e})") from e
+    if isinstance(sd, dict) and sd.get("format") == TRAINED_FORMAT:
+        net = SuperPoint(sd["layout"], sd["widths"])
+        try:
+            net.load_state_dict(sd["state_dict"], strict=True)
+        except RuntimeError as e:
+            raise ValueError(f"{path}: state_dict does not fit its widths {sd['widths']}: {e}") from e
+        net.trained = {k: sd[k] for k in ("stage", "conf", "step")}
+        return net.eval()
     ours, layout = convert_state_dict(sd, layout, str(path))
     net = SuperPoint(layout)
     net.load_state_dict(ours, strict=True)

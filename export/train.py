@@ -34,6 +34,7 @@ from rgbd_reloc.runtime.inference.preprocess import prepare
 from rgbd_reloc.runtime.io.frames import open_frames
 
 from .global_net import GlobalNet, make_conf, model_metadata
+from . import superpoint_train
 from .mining import hardest, mine_pairs, mining_thresholds
 from .netvlad import kmeans
 
@@ -327,8 +328,10 @@ def load_checkpoint(path, xfeat_weights=None) -> tuple[GlobalNet, dict]:
 
 def build_parser() -> argparse.ArgumentParser:
     from .paths import shared_dir
-    p = argparse.ArgumentParser(prog="reloc-train", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="reloc-train",
+                                description="Train the project's networks: `global` (a NetVLAD branch on a map's "
+                                            "own frames; reloc-train global --help) and `superpoint` (the local "
+                                            "features, in the paper's three stages; reloc-train superpoint --help).")
     sub = p.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("global", help="train a global branch (NetVLAD) on a frame folder with poses",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -356,22 +359,28 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt")
     g.add_argument("--imagenet", default=None, help="torchvision ResNet-18 ImageNet state_dict to start from")
     g.add_argument("--xfeat-weights", default=str(shared_dir() / "weights/xfeat/xfeat.pt"))
+    g.set_defaults(func=_cmd_global)
+    superpoint_train.add_command(sub)
     return p
+
+
+def _cmd_global(a) -> Path:
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    conf = TrainConfig(**{f.name: getattr(a, "conf" if f.name == "conf_name" else f.name)
+                          for f in fields(TrainConfig)})
+    return train_global(a.frames, a.out, conf, resume=a.resume)
 
 
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
+    t = time.time()
     try:
-        conf = TrainConfig(**{f.name: getattr(a, "conf" if f.name == "conf_name" else f.name)
-                              for f in fields(TrainConfig)})
-        t = time.time()
-        ck = train_global(a.frames, a.out, conf, resume=a.resume)
+        out = a.func(a)
     except (FileNotFoundError, ValueError) as e:
         print(f"reloc-train: error: {e}", file=sys.stderr)
         return 2
-    print(f"wrote {ck} ({time.time() - t:.0f} s)")
+    print(f"wrote {out} ({time.time() - t:.0f} s)")
     return 0
 
 

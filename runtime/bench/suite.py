@@ -124,24 +124,28 @@ def check_alpha(text: str) -> str:
     return text
 
 
-def run_dir_name(config: str, alpha, precision: str | None = None) -> str:
-    """A run's folder: the configuration and alpha, and the models' precision unless fp32 (the
-    folders of runs before there was a choice), so that a rerun resumes only its own kind of run."""
-    return f"{config}-alpha-{alpha}" + ("" if (precision or "fp32") == "fp32" else f"-{precision}")
+def run_dir_name(config: str, alpha, precision: str | None = None, features: str | None = None) -> str:
+    """A run's folder: the configuration and alpha, the models' precision unless fp32 and the
+    local features unless the default (the folders of runs before there was a choice), so that a
+    rerun resumes only its own kind of run."""
+    return (f"{config}-alpha-{alpha}" + ("" if (precision or "fp32") == "fp32" else f"-{precision}")
+            + ("" if features is None else f"-{features}"))
 
 
 def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"), alpha="0.5",
               cache_dir=None, threads: int | None = None, limit: int | None = None, log=None,
-              precision: str | None = None) -> list[dict]:
+              precision: str | None = None, features: str | None = None) -> list[dict]:
     """Run each configuration on each protocol; one row per (protocol, configuration).
 
     ``precision``: the ONNX model variants the maps are built with and the queries run by (None:
-    fp32), so that two variants are compared on the same frames.
+    fp32), so that two variants are compared on the same frames. ``features``: the local backend
+    the maps are built with (None: the default, ``default_features``); the queries use the map's.
 
     A protocol that cannot run (a missing folder, a map that cannot be built) gives rows with its
     ``error`` and the suite goes on with the next.
     """
     log = emitter(log, "bench")
+    from ..features.factory import default_features
     from ..mapping.cache import default_cache_dir, resolve_map
     from ..runner import run_queries
     cache = Path(cache_dir) if cache_dir else default_cache_dir()
@@ -149,15 +153,16 @@ def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"
     rows = []
     for p in protocols:
         try:
-            mpath = resolve_map(p.map, None, None, cache, threads=threads, log=log, precision=precision)
+            mpath = resolve_map(p.map, features, None, cache, threads=threads, log=log, precision=precision)
         except (RelocError, OSError) as e:
             log(f"{p.name}: {e}")
             rows += [{"protocol": p.name, "config": c, "error": str(e)} for c in configs]
             continue
         for c in configs:
-            run = out / p.name / run_dir_name(c, alpha, precision)
+            run = out / p.name / run_dir_name(c, alpha, precision, features)
             log(f"{p.name}: {c} (alpha {alpha}) -> {run}")
             row = {"protocol": p.name, "config": c, "alpha": alpha, "models": precision or "fp32",
+                   "features": features or default_features(),
                    "map": str(p.map), "query": str(p.query), "out": str(run)}
             try:
                 s = run_queries(p.query, mpath, run, alpha=alpha, pose=c, cache_dir=cache, threads=threads,

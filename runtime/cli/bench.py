@@ -31,7 +31,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from ..core.choices import PRECISIONS
+from ..core.choices import LOCAL_FEATURES, PRECISIONS
 from ..core.errors import FrameError, InputError
 from .options import cache_options, run_cli, threads_options
 
@@ -132,14 +132,15 @@ def cmd_suite(a) -> int:
         raise InputError(f"protocol names must be distinct, got {', '.join(names)}")
     out = Path(a.out) if a.out else (Path(a.suite) / "runs" if a.suite else Path("reloc-bench-suite"))
     rows = run_suite(protocols, out, configs=configs, alpha=a.alpha, cache_dir=a.cache_dir, threads=a.threads,
-                     limit=a.limit, log=log, precision=a.precision)
+                     limit=a.limit, log=log, precision=a.precision, features=a.features)
     cpu = cpu_model()
     print(f"CPU: {cpu}")
-    print(f"alpha {a.alpha}; models {a.precision}; runs in {out}")
+    print(f"alpha {a.alpha}; models {a.precision}; local features {a.features or 'default'}; runs in {out}")
     print()
     print(suite_table(rows, configs))
     if a.json:
-        Path(a.json).write_text(json.dumps({"cpu": cpu, "alpha": a.alpha, "precision": a.precision, "configs": configs,
+        Path(a.json).write_text(json.dumps({"cpu": cpu, "alpha": a.alpha, "precision": a.precision,
+                                            "features": a.features, "configs": configs,
                                             "suite": rows},
                                            indent=1, default=float) + "\n")
     return 1 if any("error" in r for r in rows) else 0
@@ -226,11 +227,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pose configurations, comma-separated (default %(default)s; see reloc-run --pose)")
     p.add_argument("--alpha", default="0.5", help="Net-AF weight of RGB in [0, 1], or 'auto' (default 0.5)")
     p.add_argument("--out", default=None,
-                   help="where the runs go, OUT/<protocol>/<config>-alpha-<alpha>[-<precision>] (default SUITE_DIR/runs)")
+                   help="where the runs go, OUT/<protocol>/<config>-alpha-<alpha>[-<precision>][-<features>] "
+                        "(default SUITE_DIR/runs)")
     p.add_argument("--limit", type=int, default=None, help="only the first N queries of each protocol")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="ONNX model variants the maps are built with and the queries run by (default %(default)s); "
                         "runs of another than fp32 go to folders named with it")
+    p.add_argument("--features", choices=LOCAL_FEATURES, default=None,
+                   help="local features the maps are built with (default: xfeat when installed, else sift); "
+                        "runs with a named backend go to folders named with it")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     p.set_defaults(fn=cmd_suite)
     return ap

@@ -224,6 +224,23 @@ def test_bench_suite_runs_another_precision_apart(suite, tmp_path, capsys):
     assert "-int8-" in built.name and load_map(built).precision == "int8"
 
 
+def test_bench_suite_runs_other_local_features_apart(suite, tmp_path, capsys):
+    """--features sift: the maps are built with SIFT (the queries use the map's), into run folders
+    named with the backend."""
+    rc = bench_main(["suite", str(suite), "--protocols", "desk-fast", "--configs", "default", "--limit", "2",
+                     "--features", "sift", "--threads", "1", "--cache-dir", str(tmp_path / "cache"),
+                     "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "rows.json")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "local features sift" in out
+    info = json.loads((tmp_path / "rows.json").read_text())
+    (row,) = info["suite"]
+    assert info["features"] == "sift" and row["features"] == "sift" and row["queries"] == 2
+    assert Path(row["out"]) == tmp_path / "runs" / "desk-fast" / "default-alpha-0.5-sift"
+    (built,) = [p for p in (tmp_path / "cache").iterdir() if (p / "header.json").is_file()]
+    assert load_map(built).header["features"]["backend"] == "sift"
+
+
 def test_cli_suite_and_errors(tmp_path, capsys):
     assert synth_main(["suite", str(tmp_path / "s"), "--size", "ci", "--scales", "desk", "--walks", "rotation",
                        "--tum", "none"]) == 0

@@ -11,6 +11,7 @@ from rgbd_reloc.runtime.inference.onnx_model import OnnxModel, default_model_pat
 from tolerances import PARITY_MAX_ABS, PARITY_MIN_COSINE
 
 SHIPPED = [("local", "fp32"), ("local", "fp16"), ("local", "int8"),
+           ("superpoint", "fp32"), ("superpoint", "fp16"), ("superpoint", "int8"),
            ("global-rgb", "fp32"), ("global-depth", "fp32")]
 
 
@@ -24,6 +25,8 @@ def test_manifest_matches_files():
             assert e.get(field), (name, field)
     assert (models_dir() / "LICENSE.xfeat").read_text().startswith(" " * 33 + "Apache License")
     assert "XFeat" in (models_dir() / "NOTICE").read_text()
+    sp = man["models"]["superpoint.onnx"]
+    assert sp["licence"].startswith("Apache-2.0") and "reloc-train superpoint" in sp["source"]
     px = man["models"]["xfeat.onnx"]["parity_fp32_vs_torch"]
     assert max(px["max_abs_diff"].values()) <= PARITY_MAX_ABS and px["min_descriptor_cosine"] >= PARITY_MIN_COSINE
 
@@ -31,11 +34,13 @@ def test_manifest_matches_files():
 @pytest.mark.parametrize("kind,precision", SHIPPED)
 def test_shipped_model_loads_and_describes_itself(kind, precision):
     m = OnnxModel(default_model_path(kind, precision), threads=1)
-    assert m.kind == kind
+    assert m.kind == ("local" if kind == "superpoint" else kind)
     assert m.meta["export"]["precision"] == precision and m.meta["export"]["opset"] == 18
     assert len(m.meta["source_sha256"]) == 64
     if kind == "global-depth":
         assert m.meta["depth"]["rule"] in ("inverse", "clip")
+    if kind == "superpoint":         # the project's own, trained through the three stages
+        assert m.meta["name"] == "superpoint-rgbd-reloc-cpu" and m.meta["trained"]["stage"] == "superpoint"
 
 
 def test_shipped_global_descriptors(kitchen_dir):

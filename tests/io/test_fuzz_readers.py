@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rgbd_reloc.runtime import FrameError, FrameWriter, Intrinsics, MapError, RelocError, open_frames
+from rgbd_reloc.runtime import FrameError, FrameWriter, Intrinsics, RelocError, open_frames
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 TINY = Intrinsics(8, 6, 10.0, 10.0, 4.0, 3.0)

@@ -1,0 +1,195 @@
+"""reloc-train superpoint: the synthetic shapes and their labels, the label layout against the
+network's output layout, the losses, a short MagicPoint run that learns, exact resume, the
+adapt and superpoint stages end to end, the export of a trained checkpoint through the runtime's
+extractor, and the keypoint evaluation's protocols on real kitchen frames."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from rgbd_reloc.export import sp_losses as L
+from rgbd_reloc.export.homography import sample_homography, warp_image, warp_points
+from rgbd_reloc.export.keypoint_eval import evaluate, pair_scores, project_with_depth
+from rgbd_reloc.export.shapes import KINDS, draw_shape
+from rgbd_reloc.export.superpoint import SuperPoint, load_superpoint
+from rgbd_reloc.export.superpoint_train import (adapt, read_checkpoint, read_labels, stage_config,
+                                                train_magicpoint)
+from rgbd_reloc.export.train import main as train_main
+from rgbd_reloc.export.xfeat import depth_to_space
+from rgbd_reloc.runtime.features.base import Features
+
+QUIET = dict(log=lambda *a: None)
+
+
+def test_shapes_label_only_visible_structure():
+    rng = np.random.default_rng(0)
+    for kind in KINDS:
+        for _ in range(20):
+            img, pts = draw_shape(rng, kind, 120, 160)
+            assert img.shape == (120, 160) and img.dtype == np.uint8
+            assert np.all((pts >= 0) & (pts <= [159, 119]))
+            if kind in ("ellipses", "noise"):
+                assert len(pts) == 0
+                continue
+            if kind in ("polygon", "cube", "star"):
+                assert len(pts) >= 3, kind
+            # every corner sits on drawn structure: the image varies within 4 px of it (the
+            # tolerance of the held-out figures)
+            for x, y in pts:
+                x, y = int(round(x)), int(round(y))
+                win = img[max(0, y - 4):y + 5, max(0, x - 4):x + 5].astype(float)
+                assert win.max() - win.min() >= 15, (kind, x, y)
+
+
+def test_homography_keeps_every_pixel_sourced_and_moves_points():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        H = sample_homography(rng, 120, 160)
+        cover = warp_image(np.full((120, 160), 255, np.uint8), H, interpolation=cv2.INTER_NEAREST)
+        assert (cover > 0).mean() > 0.99
+        dot = np.zeros((120, 160), np.float32)
+        x, y = rng.integers(30, 130), rng.integers(30, 90)
+        dot[y, x] = 1.0
+        dot = cv2.GaussianBlur(dot, (0, 0), 2.0)
+        w = warp_image(dot, H)
+        q = warp_points(H, [[x, y]])[0]
+        if 0 <= q[0] < 160 and 0 <= q[1] < 120 and w.max() > 0:
+            peak = np.unravel_index(np.argmax(w), w.shape)
+            assert abs(peak[1] - q[0]) <= 1.5 and abs(peak[0] - q[1]) <= 1.5
+
+
+def test_cell_labels_follow_the_networks_layout():
+    """A keypoint's class is the channel whose probability ``depth_to_space`` puts at its pixel."""
+    rng = np.random.default_rng(2)
+    pts = rng.uniform([0, 0], [159, 119], (40, 2)).round()
+    kmap = L.keypoint_map([pts], 120, 160)
+    labels = L.cell_labels(kmap)
+    onehot = torch.nn.functional.one_hot(labels, 65).permute(0, 3, 1, 2).float()
+    back = depth_to_space(onehot[:, :64])
+    # each labelled pixel is a keypoint, every cell with keypoints has exactly one labelled
+    assert torch.all(back[kmap == 0] == 0)
+    occupied = kmap.reshape(1, 15, 8, 20, 8).amax((2, 4))
+    assert int(back.sum()) == int(occupied.sum())
+    assert torch.equal(labels == 64, occupied[0][None] == 0)
+
+
+def test_descriptor_loss_prefers_corresponding_cells():
+    torch.manual_seed(0)
+    d = torch.randn(2, 32, 15, 20)
+    H = torch.from_numpy(np.stack([np.eye(3)] * 2))
+    same, pos = L.descriptor_loss(d, d, H)
+    shuffled, _ = L.descriptor_loss(d, d[:, :, torch.randperm(15)], H)
+    assert pos == pytest.approx(1 / 300)          # under the identity a cell's positive is itself
+    assert float(same) < 0.1 * float(shuffled)
+
+
+def test_magicpoint_learns(tmp_path):
+    c = stage_config("magicpoint", "cpu", steps=120, batch=8, log_every=20, eval_every=60, save_every=30,
+                     eval_images=32)
+    train_magicpoint(tmp_path / "a", c, **QUIET)
+    log = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    first, last = log[0], log[-1]
+    losses = [e["loss"] for e in log if "loss" in e]
+    assert losses[-1] < 0.2 * losses[0], losses
+    # the strongest peaks move onto the true corners (the threshold's figures need longer runs)
+    assert last["top_k_precision"] > 3 * first["top_k_precision"] and last["top_k_precision"] > 0.1, (first, last)
+
+
+def test_magicpoint_resumes_exactly(tmp_path):
+    torch.set_num_threads(1)          # one thread: the same float reduction order in both runs
+    kw = dict(batch=4, log_every=10, eval_every=20, save_every=10, eval_images=8)
+    ck = train_magicpoint(tmp_path / "a", stage_config("magicpoint", "cpu", steps=20, **kw), **QUIET)
+    train_magicpoint(tmp_path / "b", stage_config("magicpoint", "cpu", steps=10, **kw), **QUIET)
+    ckb = train_magicpoint(tmp_path / "b", stage_config("magicpoint", "cpu", steps=20, **kw), resume=True, **QUIET)
+    sa, sb = read_checkpoint(ck), read_checkpoint(ckb)
+    assert sa["step"] == sb["step"] == 20
+    assert all(torch.equal(sa["state_dict"][k], sb["state_dict"][k]) for k in sa["state_dict"])
+    # and the run is the seed's: a second straight run has the same weights
+    ck2 = train_magicpoint(tmp_path / "c", stage_config("magicpoint", "cpu", steps=20, **kw), **QUIET)
+    s2 = read_checkpoint(ck2)
+    assert all(torch.equal(sa["state_dict"][k], s2["state_dict"][k]) for k in sa["state_dict"])
+
+
+@pytest.fixture(scope="module")
+def detector(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mp")
+    c = stage_config("magicpoint", "cpu", steps=60, batch=4, log_every=30, eval_every=60, eval_images=8)
+    return train_magicpoint(out, c, **QUIET)
+
+
+def test_adapt_and_superpoint_stages(tmp_path, detector):
+    rng = np.random.default_rng(3)
+    imgs = np.stack([draw_shape(rng, k, 120, 160)[0] for k in KINDS * 5])
+    # a 60-step detector is not yet confident: a low threshold, to test the mechanics
+    c = stage_config("adapt", "cpu", homographies=6, threshold=0.002)
+    labels = adapt(detector, tmp_path / "adapt", c, images=imgs, **QUIET)
+    images, kps = read_labels(tmp_path / "adapt")
+    assert images.shape == (40, 120, 160) and len(kps) == 40
+    info = json.loads((tmp_path / "adapt" / "adapt.json").read_text())
+    assert info["keypoints_per_image"]["mean"] > 0
+    # the superpoint stage through the CLI, from the detector the labels name
+    code = train_main(["superpoint", "--stage", "superpoint", "--labels", str(tmp_path / "adapt"),
+                       "--out", str(tmp_path / "sp"), "--steps", "20", "--batch", "4"])
+    assert code == 0
+    st = read_checkpoint(tmp_path / "sp" / "checkpoint.pt")
+    assert st["stage"] == "superpoint" and st["step"] == 20 and st["extra"]["init"] == str(detector.resolve())
+    log = [json.loads(x) for x in (tmp_path / "sp" / "log.jsonl").read_text().splitlines()]
+    assert "heldout_nn_cell" in log[-1] and np.isfinite(log[-1]["descriptor"])
+    assert labels.is_file()
+
+
+def test_cli_errors(tmp_path, capsys):
+    assert train_main(["superpoint", "--stage", "adapt", "--out", str(tmp_path)]) == 2
+    assert "--detector" in capsys.readouterr().err
+    assert train_main(["superpoint", "--stage", "superpoint", "--labels", str(tmp_path / "none"),
+                       "--out", str(tmp_path / "o")]) == 2
+    assert "no pseudo labels" in capsys.readouterr().err
+    assert train_main(["superpoint", "--stage", "magicpoint", "--out", str(tmp_path), "--height", "100"]) == 2
+
+
+def test_trained_checkpoint_exports_and_runs_in_the_runtime(tmp_path, detector, kitchen_dir):
+    from rgbd_reloc.export.export_superpoint import export_superpoint
+    from rgbd_reloc.runtime.features.local_onnx import OnnxLocalExtractor
+    from rgbd_reloc.runtime.io.frames import open_frames
+    net = load_superpoint(detector)
+    assert isinstance(net, SuperPoint) and net.trained["stage"] == "magicpoint" and net.widths[0] == 16
+    out = export_superpoint(detector, tmp_path / "sp.onnx")
+    ex = OnnxLocalExtractor(out, top_k=500)
+    assert ex.model.meta["name"] == "superpoint-rgbd-reloc-cpu" and ex.model.meta["trained"]["step"] == 60
+    # ours: the top-k decides, not Magic Leap's threshold (a 60-step detector has few confident peaks)
+    assert ex.model.meta["postprocess"]["threshold"] == 0.0
+    img = open_frames(kitchen_dir)[0].color()
+    f = ex(img)
+    assert len(f) == 500 and f.descriptors.shape == (500, 256)
+    # the ONNX probabilities are the torch module's
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32)[None, None] / 255.0
+    with torch.no_grad():
+        prob_t = net(torch.from_numpy(gray))[0].numpy()
+    prob_o = ex.model.run(gray)["keypoint_prob"]
+    assert np.abs(prob_t - prob_o).max() < 1e-4
+
+
+def test_keypoint_eval_protocols_on_kitchen(kitchen_dir):
+    # identity: every keypoint repeats and matches itself
+    kp = np.random.default_rng(0).uniform(0, 100, (50, 2)).astype(np.float32)
+    d = np.random.default_rng(1).normal(size=(50, 8)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    f = Features(kp, d, np.ones(50, np.float32))
+    ok = np.ones(50, bool)
+    s = pair_scores(f, f, kp.astype(float), ok, kp.astype(float), ok, 3.0)
+    assert s["repeated"] == s["kp"] == 100 and s["correct"] == s["matches"] == 50
+    # depth projection with the identity pose returns the pixels themselves
+    from rgbd_reloc.runtime.io.frames import open_frames
+    fr = open_frames(kitchen_dir)[0]
+    depth = fr.depth()
+    ys, xs = np.nonzero(depth > 0)
+    pts = np.stack([xs[::5000], ys[::5000]], 1).astype(np.float64)
+    p, vis = project_with_depth(pts, depth, depth, fr.intrinsics.K, np.eye(4))
+    assert vis.all() and np.abs(p - pts).max() < 1e-6
+    # SIFT on real frames: far above chance on both protocols, and matches mostly correct
+    res = evaluate(kitchen_dir, {"sift": "sift"}, pairs=4, gap=5, top_k=500)["methods"]["sift"]
+    assert res["homography"]["repeatability"] > 0.4 and res["homography"]["match_precision"] > 0.7
+    assert res["neighbours"]["matching_score"] > 0.1 and res["neighbours"]["match_precision"] > 0.4
