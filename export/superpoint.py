@@ -27,8 +27,8 @@ from torch import nn
 from .xfeat import depth_to_space
 
 # Channel widths (conv1, conv2, conv3, conv4, head, descriptor): the paper's, and the narrower
-# network the project trains on a 2-core CPU (about 7x less compute per pixel; BENCHMARKS.md,
-# "SuperPoint"). Both public checkpoints have the paper's.
+# network the project trains on a 2-core CPU (6.7x the paper's training images per second at
+# 120x160 on this machine; docs/training.md). Both public checkpoints have the paper's.
 WIDTHS = {"paper": (64, 64, 128, 128, 256, 256), "cpu": (16, 32, 64, 64, 128, 256)}
 LAYOUTS = ("magicleap", "open", "bn")
 PUBLIC_LAYOUTS = ("magicleap", "open")

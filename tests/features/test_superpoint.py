@@ -139,3 +139,26 @@ def test_export_and_runtime_extractor(tmp_path, kitchen_dir):
     assert f.descriptors.shape[1] == 256 and 0 < len(f) <= 200
     assert np.allclose(np.linalg.norm(f.descriptors, axis=1), 1, atol=UNIT_NORM_ATOL)
     assert f.keypoints[:, 0].max() < 330 and f.keypoints[:, 1].max() < 250
+
+
+def test_the_shipped_superpoint_builds_a_map_and_localizes(tmp_path):
+    """--features superpoint end to end on the embedded demo scene: the project's own model
+    (models/superpoint.onnx) builds the map and localizes the queries."""
+    import rgbd_reloc.runtime as rt
+    from rgbd_reloc.runtime.core.geometry import rotation_error_deg, translation_error
+    from rgbd_reloc.runtime.io.demo import demo_dir
+    from tolerances import SUCCESS_DEG, SUCCESS_M
+    root = demo_dir()
+    path = rt.build_map(root / "map", tmp_path / "sp.map", features="superpoint", global_desc="hybrid")
+    assert rt.load_map(path).header["features"]["backend"] == "superpoint"
+    loc = rt.Localizer.from_map(path, alpha="auto")
+    queries = rt.open_frames(root / "query")
+    ok = wrong = 0
+    for fr in queries:
+        res = loc.localize(*fr.rgbd(), fr.intrinsics)
+        if res.ok:
+            good = translation_error(res.pose, fr.pose) < SUCCESS_M and rotation_error_deg(res.pose, fr.pose) < SUCCESS_DEG
+            ok += good
+            wrong += not good
+    loc.close()
+    assert ok >= 0.8 * len(queries) and wrong == 0, (ok, wrong, len(queries))
