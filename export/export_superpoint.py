@@ -64,8 +64,9 @@ def export_superpoint(weights, out, layout: str | None = None, opset: int = OPSE
 
 def _cmd(args) -> int:
     from .manifest import update_manifest
-    out = export_superpoint(args.weights, args.out, args.layout, args.opset, args.threshold)
-    ours = load_superpoint(args.weights, args.layout).trained is not None
+    net = load_superpoint(args.weights, args.layout)
+    out = export_superpoint_module(net, args.out, sha256_file(args.weights), args.opset, args.threshold)
+    ours = net.trained is not None
     default_licence = ("Apache-2.0 (rgbd-reloc: trained by the project on its own synthetic data)" if ours
                        else "that of the checkpoint (Magic Leap: non-commercial; open: MIT)")
     update_manifest(out, command=f"reloc-export superpoint --weights {Path(args.weights).name}",

@@ -33,7 +33,7 @@ from rgbd_reloc.runtime.pose.matching import match_descriptors
 from .homography import HomographyConfig, inside, sample_homography, warp_image, warp_points
 
 
-def make_extractor(spec: str, top_k: int, tmp: Path, max_side: int | None = None):
+def make_extractor(spec: str, top_k: int, tmp: Path, max_side: int | None = None, name: str = "model"):
     """A runtime extractor from a backend name, an ONNX file or a SuperPoint checkpoint.pt;
     ``max_side``: the longer side a learned network sees (None: the image's; OpenCV ignores it)."""
     from rgbd_reloc.runtime.features.factory import make_local_extractor
@@ -44,7 +44,7 @@ def make_extractor(spec: str, top_k: int, tmp: Path, max_side: int | None = None
     p = Path(spec)
     if p.suffix == ".pt":
         from .export_superpoint import export_superpoint
-        onnx_path = tmp / f"{abs(hash(str(p.resolve())))}.onnx"
+        onnx_path = tmp / f"{name}.onnx"
         export_superpoint(p, onnx_path)
         return OnnxLocalExtractor(onnx_path, top_k=top_k, max_side=max_side)
     if p.suffix == ".onnx":
@@ -144,7 +144,7 @@ def evaluate(frames, methods: dict[str, str], pairs: int = 40, gap: int = 1, top
     """{method: {"homography": {...}, "neighbours": {...}}} (see the module docstring)."""
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        ex = {name: make_extractor(spec, top_k, Path(tmp), max_side) for name, spec in methods.items()}
+        ex = {name: make_extractor(spec, top_k, Path(tmp), max_side, name) for name, spec in methods.items()}
         hp = list(homography_pairs(frames, pairs, seed))
         dp = list(depth_pairs(frames, pairs, gap))
         for name, f in ex.items():
@@ -196,8 +196,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     methods = {}
     for m in a.method:
-        name, _, spec = m.partition("=") if "=" in m else (Path(m).stem if m not in LOCAL_FEATURES else m, "", m)
-        methods[name] = spec
+        name, _, spec = m.rpartition("=")
+        methods[name or (spec if spec in LOCAL_FEATURES else Path(spec).stem)] = spec
     try:
         res = evaluate(a.frames, methods, a.pairs, a.gap, a.top_k, seed=a.seed, max_side=a.max_side)
     except (FileNotFoundError, ValueError) as e:

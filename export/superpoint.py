@@ -14,16 +14,16 @@ The module's own parameter names are Magic Leap's, plus ``bn<name>`` BatchNorms 
 A third layout, ``bn``, is the one ``reloc-train superpoint`` trains: conv -> BatchNorm -> ReLU,
 and the two 1x1 output layers plain convolutions. A BatchNorm on the output logits (``open``)
 holds every logit channel at the scale of its affine parameters, which Adam moves by about the
-learning rate per step: the dustbin's prior took thousands of steps to learn.
+learning rate per step: with it the detector loss fell from 4.35 to 3.8 in 120 steps, without it
+to 0.18 (docs/training.md).
 """
 from __future__ import annotations
-
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .checkpoint import read_state
 from .xfeat import depth_to_space
 
 # Channel widths (conv1, conv2, conv3, conv4, head, descriptor): the paper's, and the narrower
@@ -156,25 +156,25 @@ def convert_state_dict(state_dict: dict, layout: str | None = None, source: str 
     return out, layout
 
 
+def trained_network(state: dict, source: str = "checkpoint") -> SuperPoint:
+    """The network of a ``reloc-train superpoint`` checkpoint dict (its layout and widths), with
+    ``trained`` set to its stage, conf and step."""
+    net = SuperPoint(state["layout"], state["widths"])
+    try:
+        net.load_state_dict(state["state_dict"], strict=True)
+    except RuntimeError as e:
+        raise ValueError(f"{source}: state_dict does not fit its widths {state['widths']}: {e}") from e
+    net.trained = {k: state[k] for k in ("stage", "conf", "step")}
+    return net
+
+
 def load_superpoint(weights, layout: str | None = None) -> SuperPoint:
     """SuperPoint with a checkpoint in either public layout, or one ``reloc-train superpoint``
     wrote (its own layout and widths), loaded strictly, eval mode."""
-    path = Path(weights)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: SuperPoint weights not found")
-    try:
-        sd = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001
-        raise ValueError(f"{path}: not a loadable torch state_dict ({e})") from e
+    sd = read_state(weights, "SuperPoint checkpoint")
     if isinstance(sd, dict) and sd.get("format") == TRAINED_FORMAT:
-        net = SuperPoint(sd["layout"], sd["widths"])
-        try:
-            net.load_state_dict(sd["state_dict"], strict=True)
-        except RuntimeError as e:
-            raise ValueError(f"{path}: state_dict does not fit its widths {sd['widths']}: {e}") from e
-        net.trained = {k: sd[k] for k in ("stage", "conf", "step")}
-        return net.eval()
-    ours, layout = convert_state_dict(sd, layout, str(path))
+        return trained_network(sd, str(weights)).eval()
+    ours, layout = convert_state_dict(sd, layout, str(weights))
     net = SuperPoint(layout)
     net.load_state_dict(ours, strict=True)
     return net.eval()

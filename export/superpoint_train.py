@@ -31,10 +31,11 @@ from rgbd_reloc.runtime.core.log import emitter
 from rgbd_reloc.runtime.core.progress import progress
 
 from . import sp_losses as L
+from .checkpoint import read_state, write_state
 from .homography import inside, photometric, sample_homography, warp_image, warp_points
 from .shapes import random_shape
 from .superpoint import TRAINED_FORMAT as FORMAT
-from .superpoint import WIDTHS, SuperPoint
+from .superpoint import WIDTHS, SuperPoint, trained_network
 
 STAGES = ("magicpoint", "adapt", "superpoint")
 
@@ -168,32 +169,11 @@ def save_checkpoint(path: Path, stage: str, net: SuperPoint, opt, step: int, c: 
              "widths": list(net.widths), "state_dict": net.state_dict(),
              "optimizer": opt.state_dict() if opt is not None else None, "step": int(step),
              "np_rng": rng.bit_generator.state, "torch_gen": gen.get_state(), "extra": extra or {}}
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
-    return path
+    return write_state(path, state)
 
 
 def read_checkpoint(path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001
-        raise ValueError(f"{path}: not a loadable checkpoint ({e})") from e
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise ValueError(f"{path}: not an rgbd-reloc SuperPoint checkpoint (reloc-train superpoint writes them)")
-    return state
-
-
-def network_of(state: dict) -> SuperPoint:
-    net = SuperPoint(state["layout"], state["widths"])
-    try:
-        net.load_state_dict(state["state_dict"], strict=True)
-    except RuntimeError as e:
-        raise ValueError(f"checkpoint's state_dict does not fit its widths {state['widths']}: {e}") from e
-    return net
+    return read_state(path, "SuperPoint checkpoint", FORMAT, "reloc-train superpoint")
 
 
 class _Log:
@@ -279,8 +259,6 @@ def _train_loop(stage: str, out: Path, c: SPConfig, conf: str, net: SuperPoint, 
             logf(entry)
         if done % c.save_every == 0 or done == c.steps:
             save_checkpoint(ckpt, stage, net, opt, done, c, conf, rng, gen, extra)
-    if step == 0 and c.steps == 0:
-        save_checkpoint(ckpt, stage, net, opt, 0, c, conf, rng, gen, extra)
     return ckpt
 
 
@@ -313,7 +291,7 @@ def adapt(detector, out, c: SPConfig, conf: str = "cpu", images: np.ndarray | No
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state = read_checkpoint(detector)
-    net = network_of(state).eval()
+    net = trained_network(state, str(detector)).eval()
     if images is None:
         images = adapt_images(c.images, c.height, c.width, c.seed, log)
     h, w = images.shape[1:]
@@ -378,10 +356,18 @@ def pair_batch(rng: np.random.Generator, images, labels, idx, c: SPConfig):
     return ia, pa, va, ib, pb, vb, np.stack(Hs)
 
 
-def superpoint_losses(net: SuperPoint, batch, gen, c: SPConfig):
+def _pair_heads(net: SuperPoint, batch):
+    """(logits A, descriptors A, logits B, descriptors B) of a pair batch."""
+    la, da = net.heads(to_tensor(batch[0]))
+    lb, db = net.heads(to_tensor(batch[3]))
+    return la, da, lb, db
+
+
+def superpoint_losses(net: SuperPoint, batch, gen, c: SPConfig, heads=None):
+    """The detector losses of both images plus the descriptor loss; ``heads``: the network's
+    outputs on the batch when already computed (``_pair_heads``)."""
     ia, pa, va, ib, pb, vb, Hs = batch
-    la, da = net.heads(to_tensor(ia))
-    lb, db = net.heads(to_tensor(ib))
+    la, da, lb, db = heads if heads is not None else _pair_heads(net, batch)
     vcb = L.cell_valid(torch.from_numpy(np.stack(vb))[:, None])
     det = L.detector_loss(la, L.cell_labels(L.keypoint_map(pa, c.height, c.width), gen)) + \
         L.detector_loss(lb, L.cell_labels(L.keypoint_map(pb, c.height, c.width), gen), vcb)
@@ -391,14 +377,14 @@ def superpoint_losses(net: SuperPoint, batch, gen, c: SPConfig):
 
 @torch.no_grad()
 def heldout_pairs(net: SuperPoint, images, labels, idx, c: SPConfig) -> dict:
-    """Held-out images: the losses, and the share of keypoints of A whose nearest descriptor in B
+    """Held-out images: the losses, and the share of cells of A whose nearest descriptor in B
     (over all of B's cells) is the cell they warp to."""
     rng = np.random.default_rng([c.seed, 98])
     net.eval()
     batch = pair_batch(rng, images, labels, idx, c)
-    loss, parts = superpoint_losses(net, batch, torch.Generator().manual_seed(0), c)
-    _, da = net.heads(to_tensor(batch[0]))
-    _, db = net.heads(to_tensor(batch[3]))
+    heads = _pair_heads(net, batch)
+    loss, parts = superpoint_losses(net, batch, torch.Generator().manual_seed(0), c, heads)
+    _, da, _, db = heads
     b, d, hc, wc = da.shape
     fa = torch.nn.functional.normalize(da.reshape(b, d, -1), dim=1)
     fb = torch.nn.functional.normalize(db.reshape(b, d, -1), dim=1)

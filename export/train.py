@@ -35,6 +35,7 @@ from rgbd_reloc.runtime.io.frames import open_frames
 
 from .global_net import GlobalNet, make_conf, model_metadata
 from . import superpoint_train
+from .checkpoint import read_state, write_state
 from .mining import hardest, mine_pairs, mining_thresholds
 from .netvlad import kmeans
 
@@ -296,10 +297,7 @@ def save_checkpoint(path, net, conf: dict, opt=None, epoch: int = 0, history=(),
              "history": list(history), "mining": mining, "seed": seed,
              "frames": str(frames) if frames is not None else None, "rng": _rng_state(),
              "np_rng": rng.bit_generator.state if rng is not None else None}
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
-    return path
+    return write_state(path, state)
 
 
 def _save(path: Path, net, opt, epoch, history, conf, thr, seed, frames, rng=None) -> None:
@@ -309,15 +307,7 @@ def _save(path: Path, net, opt, epoch, history, conf, thr, seed, frames, rng=Non
 
 def load_checkpoint(path, xfeat_weights=None) -> tuple[GlobalNet, dict]:
     """A trained global branch (eval mode) and its checkpoint dict (loaded with weights_only=True)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001
-        raise ValueError(f"{path}: not a loadable checkpoint ({e})") from e
-    if not isinstance(state, dict) or state.get("format") != "rgbd-reloc-global/1":
-        raise ValueError(f"{path}: not an rgbd-reloc global-branch checkpoint")
+    state = read_state(path, "global-branch checkpoint", "rgbd-reloc-global/1")
     net = GlobalNet(state["conf"], xfeat_weights=None)
     try:
         net.load_state_dict(state["state_dict"], strict=True)
