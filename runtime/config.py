@@ -64,7 +64,9 @@ class LocalizerConfig:
     precision: Precision | None = None       # ONNX variants; must be the map's (None: the map's)
     engine: Engine = "auto"                  # what runs the ONNX models (inference.onnx_model.resolve_engine)
     threads: int | None = None               # inference threads (None: all usable cores)
-    alpha: Alpha = 0.5                       # Net-AF weight of RGB, or "auto" (the map's calibration)
+    # Net-AF weight of RGB, or "auto": per query from the map's calibration (a map without one: its
+    # stored default weight); auto is the default because it wins on every protocol (BENCHMARKS.md, "Session 11")
+    alpha: Alpha = "auto"
     topk: int = 5                            # keyframes retrieved and pooled by the pose stage
     diversity: tuple[float, float] | None = DIVERSITY   # (metres, degrees); None: the plain top-k
     max_features: int | None = None          # local features per frame (None: the map's)

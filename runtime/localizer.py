@@ -40,6 +40,7 @@ from .core.camera import Intrinsics
 from .core.cpu import usable_cores
 from .core.errors import InputError, MismatchError
 from .core.geometry import inv_se3, pose_from_tum
+from .core.log import get_logger
 from .features.base import GlobalDescriptor, LocalExtractor
 from .features.factory import make_global_descriptors, map_local_extractor
 from .inference.onnx_model import resolve_engine
@@ -53,6 +54,8 @@ from .pose.view import KeyframeView, keyframe_view
 from .retrieval.alpha import auto_alpha, query_stats
 from .retrieval.fusion import topk_diverse
 from .retrieval.index import FusedIndex
+
+_log = get_logger("localizer")
 
 
 def _count(x) -> int:
@@ -152,10 +155,15 @@ class Localizer:
         self.global_rgb, self.global_depth = global_rgb, global_depth
         self.topk = int(config.topk)
         self.calibration = (rmap.header.get("fusion") or {}).get("auto")
-        if config.alpha == "auto" and not self.calibration:
-            raise MismatchError(f"{rmap.path}: alpha 'auto' needs the map's calibration, and this map has none "
-                                "(rebuild it without --no-calibrate)")
         self.alpha = config.alpha
+        self.alpha_note = "the map's calibration" if config.alpha == "auto" else "fixed"
+        if config.alpha == "auto" and not self.calibration:
+            # a map built with --no-calibrate, or too small to calibrate: its stored default weight
+            self.alpha = float((rmap.header.get("fusion") or {}).get("default_alpha", 0.5))
+            self.alpha_note = ("the map has no auto-alpha calibration (reloc-map calibrate MAP makes one), "
+                               "so its default")
+            _log.warning("%s: alpha auto needs the map's calibration and it has none; alpha %.2f is used "
+                         "(reloc-map calibrate MAP makes one)", rmap.path, self.alpha)
         # The pose stage pools as many candidates as are retrieved.
         self.pose_config = replace(config.pose, topk=self.topk)
         self.intrinsics = rmap.intrinsics
@@ -252,6 +260,7 @@ class Localizer:
         return (f"engine {self.engine or 'none (classical features)'}, models {self.precision}, local features "
                 f"{self.map.header['features']['backend']} at "
                 + (f"{side} px (longer side)" if side else "the frames' size")
+                + f", alpha {self.alpha if self.alpha == 'auto' else format(self.alpha, 'g')} ({self.alpha_note})"
                 + f", {'parallel stages' if self.parallel else 'one stage after the other'}, budget "
                 + (f"{budget:g} ms per frame" if budget else "none"))
 
@@ -481,6 +490,8 @@ def _decision(est, conf: PoseConfig) -> dict:
         d["refinement"] = det["refine_why"]
     if "colour" in det:
         d["colour"] = det["colour"]
+    if "depth_fitness" in det:          # the depth check of a feature pose (the gate's evidence)
+        d["depth_check"] = {"fitness": float(det["depth_fitness"]), "violation": float(det["depth_violation"])}
     if est.method == "icp":
         d["depth_only"] = {k: det[k] for k in ("fitness", "rmse", "violation", "constraint", "constraint_rot",
                                                 "agreeing", "rival_margin") if k in det}

@@ -101,7 +101,7 @@ def test_a_config_refuses_a_wrong_value(field, value, match):
 
 def test_config_updates_and_preset_names():
     c = rt.LocalizerConfig()
-    assert c.alpha == 0.5 and c.pose_name == "default"
+    assert c.alpha == "auto" and c.pose_name == "default"
     b = c.updated(pose="baseline", refine="icp", alpha="0.25")
     assert b.alpha == 0.25 and b.pose.refine == "icp" and b.pose_name == "baseline"
     assert c.updated(refine="none").pose.refine == ""

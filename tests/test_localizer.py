@@ -13,6 +13,7 @@ from rgbd_reloc.runtime.inference.onnx_model import resolve_engine
 from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.localizer import Localizer
 from rgbd_reloc.runtime.mapping.build import build_map
+from rgbd_reloc.runtime.retrieval.alpha import auto_alpha
 from tolerances import SAME_POSE_ATOL
 
 MAP_IDX = range(0, 150, 5)      # 30 keyframes
@@ -50,6 +51,12 @@ def test_localizes_real_kitchen_queries(kitchen, localizer):
     assert len(r.retrieved) == 3 and r.retrieved[0].startswith("frame-")
     assert {"global_rgb", "global_depth", "retrieval", "local_features", "pose", "total"} <= set(r.timings)
     assert 0.0 <= r.alpha <= 1.0
+    assert r.alpha == pytest.approx(auto_alpha(r.query_stats, localizer.calibration), abs=1e-6)
+    assert "alpha auto (the map's calibration)" in localizer.describe_runtime()
+    checked = [x for x in reported if x.method == "kabsch"]
+    assert checked and all(localizer.pose_config.min_depth_fitness <= x.decision["depth_check"]["fitness"] <= 1
+                           and 0 <= x.decision["depth_check"]["violation"]
+                           <= localizer.pose_config.max_depth_violation for x in checked)
     # The nearest retrieved keyframe of a query 2 frames from a keyframe is that keyframe or its neighbour.
     near = sum(abs(int(r.retrieved[0][-6:]) - q.index) <= 7 for r, q in zip(results, queries))
     assert near >= 8

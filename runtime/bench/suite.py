@@ -132,7 +132,7 @@ def run_dir_name(config: str, alpha, precision: str | None = None, features: str
             + ("" if features is None else f"-{features}"))
 
 
-def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"), alpha="0.5",
+def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"), alpha="auto",
               cache_dir=None, threads: int | None = None, limit: int | None = None, log=None,
               precision: str | None = None, features: str | None = None) -> list[dict]:
     """Run each configuration on each protocol; one row per (protocol, configuration).

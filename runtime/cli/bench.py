@@ -16,7 +16,7 @@
       onnxruntime fp32, load average, optional onnxruntime profile. The torch eager rows come
       from the export side: `python -m rgbd_reloc.export.bench models QUERIES ...` (same options)
 
-  reloc-bench suite SUITE_DIR [--configs default,baseline] [--alpha 0.5|auto] [--protocol NAME=MAP:QUERY]
+  reloc-bench suite SUITE_DIR [--configs default,baseline] [--alpha auto|0.5] [--protocol NAME=MAP:QUERY]
       every pose configuration on every protocol of a suite (reloc-synth suite) and of any other
       map/query pair given: full success, precision, share reported, median rotation error, and
       full success on the trusted queries where the query folder lists them (trusted.txt)
@@ -178,7 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default="fp32",
                    help="model precisions, comma-separated: fp32, fp16, int8 (a map per precision: give a "
                         "frame directory as --map to build and cache them)")
-    p.add_argument("--alpha", default=0.5, type=lambda s: s if s == "auto" else float(s))
+    p.add_argument("--alpha", default="auto", type=lambda s: s if s == "auto" else float(s),
+                   help="Net-AF weight of RGB in [0, 1], or 'auto' (default: the map's calibration)")
     p.add_argument("--topk", type=int, default=5)
     p.add_argument("--limit", type=int, default=100, help="queries measured (spread over the folder)")
     p.add_argument("--parallel", default="auto",
@@ -225,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only these protocols of the suite, comma-separated (default: all; --protocol ones always run)")
     p.add_argument("--configs", default="default,baseline",
                    help="pose configurations, comma-separated (default %(default)s; see reloc-run --pose)")
-    p.add_argument("--alpha", default="0.5", help="Net-AF weight of RGB in [0, 1], or 'auto' (default 0.5)")
+    p.add_argument("--alpha", default="auto", help="Net-AF weight of RGB in [0, 1], or 'auto' (default: the map's calibration)")
     p.add_argument("--out", default=None,
                    help="where the runs go, OUT/<protocol>/<config>-alpha-<alpha>[-<precision>][-<features>] "
                         "(default SUITE_DIR/runs)")

@@ -61,8 +61,9 @@ def localizer_options() -> argparse.ArgumentParser:
                         "is installed, in bf16 where the CPU computes bf16 natively, else onnxruntime), "
                         "onnxruntime, openvino (the same files in f32), or openvino-bf16 (BENCHMARKS.md compares "
                         "them per CPU)")
-    p.add_argument("--alpha", type=_alpha, default=0.5,
-                   help="Net-AF weight of RGB in [0, 1], or 'auto' (the map's calibration; default 0.5)")
+    p.add_argument("--alpha", type=_alpha, default="auto",
+                   help="Net-AF weight of RGB in [0, 1], or 'auto' (default: per query from the map's calibration; "
+                        "a map without one uses its stored default and says so)")
     p.add_argument("--budget-ms", type=_budget, default=BUDGET_MS, metavar="MS",
                    help="time budget per frame, decode included: past it no further stage starts and the "
                         "frame ends 'not localized (budget)' (0: none; default "

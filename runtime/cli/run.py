@@ -1,6 +1,6 @@
 """reloc-run: relocalize every frame of a query directory in a map, and score it when it has ground truth.
 
-  reloc-run QUERIES --map MAP_OR_FRAMES [--out DIR] [--features NAME] [--alpha 0.5|auto] [--topk 5]
+  reloc-run QUERIES --map MAP_OR_FRAMES [--out DIR] [--features NAME] [--alpha auto|0.5] [--topk 5]
                                        [--precision fp32|fp16|int8] [--camera-in-body POSE] [--out-bag BAG]
   reloc-run --demo                 the embedded demo scene: build its map, localize its queries, print the table
   reloc-run --live --map MAP       an OAK camera (depthai), frame by frame

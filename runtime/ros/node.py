@@ -23,7 +23,7 @@ PARAMETERS = {
     "mode": ("continuous", "continuous: every frame; trigger: the next frame after ~/relocalize"),
     "publish_initialpose": (True, "publish localized poses on /initialpose too (for AMCL)"),
     "initialpose_interval_s": (5.0, "at most one /initialpose per this many seconds"),
-    "alpha": ("0.5", "Net-AF weight of colour, or auto"),
+    "alpha": ("auto", "Net-AF weight of colour in [0, 1], or auto (the map's calibration)"),
     "budget_ms": (1000.0, "time budget per frame (0: none)"),
     "sync_slop_s": (0.02, "colour/depth/camera-info stamps this close form one frame"),
 }

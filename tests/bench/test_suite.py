@@ -192,12 +192,12 @@ def test_bench_suite_runs_both_configs(suite, tmp_path, capsys):
     for r in rows:
         assert "error" not in r and r["queries"] == 8
         assert 0.0 <= r["full"] <= 1.0 and 0.0 <= r["reported"] <= 1.0
-        run = tmp_path / "runs" / r["protocol"] / f"{r['config']}-alpha-0.5"
+        run = tmp_path / "runs" / r["protocol"] / f"{r['config']}-alpha-auto"
         summary = json.loads((run / "summary.json").read_text())
         assert summary["pose"] == r["config"] and summary["metrics"]["success_5cm_5deg"] == r["full"]
     t = next(r for r in rows if r["protocol"] == "desk-trusted" and r["config"] == "default")
     assert t["trusted_queries"] == 4
-    run = tmp_path / "runs" / "desk-trusted" / "default-alpha-0.5"
+    run = tmp_path / "runs" / "desk-trusted" / "default-alpha-auto"
     assert t["trusted_full"] == trusted_metrics(run, trusted_q, trusted_q / "trusted.txt")["success_5cm_5deg"]
     q = open_frames(trusted_q)
     results = [json.loads(line) for line in (run / "results.jsonl").read_text().splitlines()]
@@ -218,7 +218,7 @@ def test_bench_suite_runs_another_precision_apart(suite, tmp_path, capsys):
     info = json.loads((tmp_path / "rows.json").read_text())
     (row,) = info["suite"]
     assert info["precision"] == "int8" and row["models"] == "int8" and row["queries"] == 2
-    run = tmp_path / "runs" / "desk-fast" / "default-alpha-0.5-int8"
+    run = tmp_path / "runs" / "desk-fast" / "default-alpha-auto-int8"
     assert Path(row["out"]) == run and json.loads((run / "run.json").read_text())["precision"] == "int8"
     (built,) = [p for p in (tmp_path / "cache").iterdir() if (p / "header.json").is_file()]
     assert "-int8-" in built.name and load_map(built).precision == "int8"
@@ -236,7 +236,7 @@ def test_bench_suite_runs_other_local_features_apart(suite, tmp_path, capsys):
     info = json.loads((tmp_path / "rows.json").read_text())
     (row,) = info["suite"]
     assert info["features"] == "sift" and row["features"] == "sift" and row["queries"] == 2
-    assert Path(row["out"]) == tmp_path / "runs" / "desk-fast" / "default-alpha-0.5-sift"
+    assert Path(row["out"]) == tmp_path / "runs" / "desk-fast" / "default-alpha-auto-sift"
     (built,) = [p for p in (tmp_path / "cache").iterdir() if (p / "header.json").is_file()]
     assert load_map(built).header["features"]["backend"] == "sift"
 

@@ -124,3 +124,23 @@ def test_diverse_topk_passes_over_near_duplicates():
     # Turned by more than the angle: not a duplicate even at the same position.
     T[1, :3, :3] = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
     assert topk_diverse(order, 3, T).tolist() == [0, 1, 3]
+
+
+def test_the_default_alpha_is_auto_and_a_map_without_calibration_says_what_it_uses(tmp_path, caplog):
+    """alpha auto is the default (it wins on every protocol, BENCHMARKS.md "Session 11"); a map
+    built without the calibration keeps working with its stored default weight, and says so (the
+    calibrated case: tests/test_localizer.py)."""
+    import logging
+
+    from rgbd_reloc.runtime import Localizer, build_map
+    from rgbd_reloc.runtime.io.demo import demo_dir
+    bare = build_map(demo_dir() / "map", tmp_path / "bare", features="sift", global_desc="thumbnail",
+                     calibrate=False)
+    q = open_frames(demo_dir() / "query")[0]
+    with caplog.at_level(logging.WARNING, logger="rgbd_reloc"):
+        loc = Localizer.from_map(bare)
+    assert loc.alpha == 0.5 and "no auto-alpha calibration" in loc.describe_runtime()
+    assert any("alpha auto needs the map's calibration" in m for m in caplog.messages)
+    r = loc.localize(q.color(), q.depth(), q.intrinsics)
+    assert r.alpha == 0.5
+    assert Localizer.from_map(bare, alpha=0.25).alpha == 0.25
