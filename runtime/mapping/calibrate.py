@@ -139,6 +139,15 @@ GATE_GRID = {
 GATE_FRAMES = 16            # held-out keyframes of the gate calibration
 
 
+# A threshold is made stricter only as far as every correct held-out attempt that the shipped gate
+# passes still clears it by this factor (a minimum at most 1/GATE_MARGIN of their weakest value, a
+# maximum at least GATE_MARGIN times their largest). Held-out keyframes meet candidates from nearer
+# than queries do (EXCLUDE_REL is a floor, queries are typically farther), so their depth evidence
+# is better than a correct query's, and a threshold at their edge refuses correct queries
+# (measured: BENCHMARKS.md, "Session 11").
+GATE_MARGIN = 2.0
+
+
 FAR_REL = 0.8               # wrong-place candidates: farther than this share of the map's median depth ...
 
 
@@ -189,9 +198,29 @@ def _passes(ev: dict, method: str, conf, mult: dict) -> bool:
             and ev["min_rival_margin"] >= c.min_rival_margin * mult.get("min_rival_margin", 1.0))
 
 
+def _shipped_threshold(name: str, method: str, conf) -> float:
+    return float(getattr(conf if method == "kabsch" else conf.icp, name))
+
+
+def _clears(kept: list[dict], method: str, conf, mult: dict) -> bool:
+    """Whether every one of these (correct) attempts' evidence clears the thresholds that ``mult``
+    makes stricter by ``GATE_MARGIN``."""
+    for name, v in mult.items():
+        if v == 1.0 or not kept:
+            continue
+        thr = _shipped_threshold(name, method, conf) * v
+        vals = [float(ev[name]) for ev in kept]
+        if name.startswith("min_") and min(vals) < GATE_MARGIN * thr:
+            return False
+        if name.startswith("max_") and GATE_MARGIN * max(vals) > thr:
+            return False
+    return True
+
+
 def _choose_gate(attempts: list[tuple[str, dict, bool]], conf) -> dict:
-    """Per method, the multipliers (``GATE_GRID``) under which no wrong attempt passes with the most
-    correct ones passing (the shipped gate when it already lets no wrong one through), and the
+    """Per method, the multipliers (``GATE_GRID``) under which the fewest wrong attempts pass with the
+    most correct ones passing, among those that the correct attempts clear by ``GATE_MARGIN``
+    (``_clears``; the shipped gate when it already lets no wrong one through), and the
     figures: attempts, correct, passing the shipped gate and the chosen one (correct, wrong)."""
     out = {}
     for method, grid in GATE_GRID.items():
@@ -205,9 +234,12 @@ def _choose_gate(attempts: list[tuple[str, dict, bool]], conf) -> dict:
             return sum(g and p for g, p in ok), sum((not g) and p for g, p in ok)
 
         shipped = score({})
+        kept = [ev for ev, good in rows if good and _passes(ev, method, conf, {})]
         best, best_key = {}, None
         for vals in itertools.product(*(grid[k] for k in keys)):
             mult = dict(zip(keys, vals))
+            if not _clears(kept, method, conf, mult):
+                continue
             good, wrong = score(mult)
             # fewest wrong, then most correct, then the least change from the shipped gate
             change = sum(abs(np.log(v)) for v in vals)
