@@ -82,6 +82,12 @@ class PoseConfig:
     # inliers' reprojection minimised from the refined pose in all six degrees ("pnp"), or the
     # feature pose ("kabsch"). docs/pose.md, session 5
     refused_refinement: str = "rotation"
+    # when the refinement is refused and what stands instead (``refused_refinement``) does not meet
+    # the colour's bound either, or the refinement moved the pose past icp.max_refine_shift /
+    # max_refine_turn, the colour and the depth disagree about the pose: "refuse" reports no feature
+    # pose (the depth-only fallback may still answer), "features" the feature pose, as before session
+    # 11 (such feature poses were mostly wrong: docs/pose.md, BENCHMARKS.md "Session 11")
+    disagreement: str = "refuse"
 
 
 # The PoseConfig fields that are lengths in metres at ``PoseConfig.ref_depth`` (see ``for_query``).

@@ -202,6 +202,8 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
         raise InputError(f"PoseConfig.gate must be full or inliers, got {conf.gate!r}")
     if conf.refused_refinement not in ("rotation", "pnp", "kabsch"):
         raise InputError(f"PoseConfig.refused_refinement must be rotation, pnp or kabsch, got {conf.refused_refinement!r}")
+    if conf.disagreement not in ("refuse", "features"):
+        raise InputError(f"PoseConfig.disagreement must be refuse or features, got {conf.disagreement!r}")
     if conf.refine_targets not in ("support", "all"):
         raise InputError(f"PoseConfig.refine_targets must be support or all, got {conf.refine_targets!r}")
     cands = list(candidates)[: max(conf.topk, 1)]
@@ -391,6 +393,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
             else:
                 refined["refine_why"] = (f"refused: it moved the pose {shift:.3f} m / {turn:.1f} deg (more than "
                                          f"{conf.icp.max_refine_shift:.3f} m / {conf.icp.max_refine_turn:.1f} deg)")
+                refined["disagree"] = True
     if conf.refine:
         timings["refine"] = (time.perf_counter() - t2) * 1e3
     if conf.depth_check and method == "kabsch" and scene.usable:
@@ -398,6 +401,10 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
                 T_check=T_depth, refined=bool(refined.get("icp_refined")), counted=counted)
     est.details.update(refined)
+    if est.ok and refined.get("disagree") and conf.disagreement == "refuse":
+        # no pose fits both the colour's keypoints and the depth: neither is trusted on its own
+        est.ok, est.T_wc, est.information = False, None, None
+        est.reason = f"colour and depth disagree about the pose (the depth refinement {refined['refine_why']})"
     est.disagreement = refined.get("icp_delta")
     est.details["early_exit"] = int(solved is not None)
     return est
@@ -461,7 +468,8 @@ def _refined_pose(T_feat, T_ref, Xw, uv, intr: Intrinsics, conf: PoseConfig):
     if ec <= bound:
         return Tc, {**out, "refine_why": f"{why}; the colour's {what} at the depth's pose: reprojection "
                                          f"{e0:.2f} -> {ec:.2f} px"}
-    return T_feat, {**out, "refine_why": why}
+    return T_feat, {**out, "disagree": True,
+                    "refine_why": f"{why}; the colour's {what} at the depth's pose: {ec:.2f} px (> {bound:.2f})"}
 
 
 @dataclass

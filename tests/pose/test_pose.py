@@ -14,6 +14,7 @@ from rgbd_reloc.runtime.core.geometry import (
     transform,
     translation_error,
 )
+from rgbd_reloc.runtime.core.errors import InputError
 from rgbd_reloc.runtime.features.opencv import make_opencv_extractor
 from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.pose.config import PoseConfig
@@ -218,9 +219,12 @@ def test_the_same_decision_at_another_scale(setup, s):
     pose passes the gate there too and its error is the kitchen's, scaled (within 2 cm at the
     kitchen's range: depth-edge tests in lifting and the ICP's noise weights are the sensor's, not scaled)."""
     q = setup["query"]
-    ref = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], PoseConfig())
+    # the feature pose at each scale: where the colour check's pixel bounds meet the unscaled sensor
+    # noise (0.3x) the default would answer from the depth alone (the disagreement test below)
+    conf = PoseConfig(disagreement="features")
+    ref = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], conf)
     views, depth, gt = _scaled_world(setup, s)
-    est = estimate_pose(setup["feats"], depth, q.intrinsics, views, PoseConfig())
+    est = estimate_pose(setup["feats"], depth, q.intrinsics, views, conf)
     assert ref.ok and est.ok, (ref.reason, est.reason)
     assert abs(est.details["keyframe_distance"] / s - ref.details["keyframe_distance"]) < 0.03
     te, re = _err(est.T_wc, gt)
@@ -229,17 +233,14 @@ def test_the_same_decision_at_another_scale(setup, s):
     assert abs(est.spread / s - ref.spread) < 0.01 * ref.spread + 1e-3
 
 
-def test_a_refinement_the_colour_image_disagrees_with_is_not_reported(setup):
-    """Depth taken while the camera turned (the query depth warped by 1.5 degrees): ICP follows the
-    depth's instant; the feature inliers' reprojection in the colour image says so, and the
-    reported pose is the colour's, nearer the ground truth than the refined one."""
-    q = setup["query"]
-    intr = q.intrinsics
+def _turned_depth(setup, degrees: float) -> np.ndarray:
+    """The query depth as a camera turned by ``degrees`` about its y axis would have seen it."""
+    intr = setup["query"].intrinsics
     d = setup["depth"]
     v, u = np.nonzero(d > 0)
     z = d[v, u].astype(np.float64)
     P = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], 1)
-    R = rotvec_to_R(np.radians([0.0, 1.5, 0.0]))
+    R = rotvec_to_R(np.radians([0.0, degrees, 0.0]))
     Pc = P @ R.T
     uu = np.rint(intr.fx * Pc[:, 0] / Pc[:, 2] + intr.cx).astype(int)
     vv = np.rint(intr.fy * Pc[:, 1] / Pc[:, 2] + intr.cy).astype(int)
@@ -247,8 +248,19 @@ def test_a_refinement_the_colour_image_disagrees_with_is_not_reported(setup):
     warped = np.zeros_like(d)
     order = np.argsort(-Pc[ok, 2])                      # far first, so that the nearest is written last
     warped[vv[ok][order], uu[ok][order]] = Pc[ok, 2][order].astype(np.float32)
-    warped = np.where(warped > 0, warped, cv2.dilate(warped, np.ones((3, 3), np.uint8)))
-    checked = estimate_pose(setup["feats"], warped, intr, setup["near"], PoseConfig())
+    return np.where(warped > 0, warped, cv2.dilate(warped, np.ones((3, 3), np.uint8)))
+
+
+def test_a_refinement_the_colour_image_disagrees_with_is_not_reported(setup):
+    """Depth taken while the camera turned (the query depth warped by 1.5 degrees): ICP follows the
+    depth's instant; the feature inliers' reprojection in the colour image says so, and the
+    reported pose is the colour's, nearer the ground truth than the refined one."""
+    q = setup["query"]
+    intr = q.intrinsics
+    warped = _turned_depth(setup, 1.5)
+    # (where no mixed pose meets the colour's bound either, the default reports no feature pose:
+    # the next test; here that case reports the feature pose, as it did before session 11)
+    checked = estimate_pose(setup["feats"], warped, intr, setup["near"], PoseConfig(disagreement="features"))
     unchecked = estimate_pose(setup["feats"], warped, intr, setup["near"], PoseConfig(refine_check=False))
     assert checked.ok and unchecked.ok, (checked.reason, unchecked.reason)
     assert checked.details["refine_why"].startswith("refused")
@@ -259,3 +271,30 @@ def test_a_refinement_the_colour_image_disagrees_with_is_not_reported(setup):
     kabsch = estimate_pose(setup["feats"], warped, intr, setup["near"],
                            PoseConfig(refine_check=True, refused_refinement="kabsch"))
     assert kabsch.ok and kabsch.details["icp_refined"] == 0
+
+
+def test_colour_and_depth_that_no_pose_reconciles_give_no_feature_pose(setup):
+    """When the depth refinement is refused and no mixed pose meets the colour's bound either (here
+    a bound below the feature pose's own reprojection), or the refinement moves the pose past its
+    limits, the feature pose is not reported: the colour and the depth disagree about it
+    (``PoseConfig.disagreement``; "features" reports it, as before)."""
+    q = setup["query"]
+    warped = _turned_depth(setup, 1.5)
+    strict = PoseConfig(method="features", refine_rel=0.0, refine_px=-0.5)
+    est = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], strict)
+    assert not est.ok and est.T_wc is None and est.T_attempt is not None
+    assert est.reason.startswith("colour and depth disagree about the pose") and "refused" in est.reason
+    old = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], replace(strict, disagreement="features"))
+    assert old.ok and old.details["icp_refined"] == 0
+    np.testing.assert_array_equal(old.T_wc, est.T_attempt)
+    moved = replace(PoseConfig(method="features", depth_check=False),
+                    icp=replace(PoseConfig().icp, max_refine_shift=1e-5, max_refine_turn=1e-3))
+    est = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], moved)
+    assert not est.ok and "moved the pose" in est.reason
+    # with the depth-only fallback (the default) the frame is answered from the depth: within
+    # 5 cm / 5 deg, at the depth's instant (1.5 degrees from the colour's)
+    auto = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], PoseConfig())
+    t, a = _err(auto.T_wc, q.pose)
+    assert auto.ok and auto.method == "icp" and t < 0.05 and a < 5.0
+    with pytest.raises(InputError, match="disagreement"):
+        estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], PoseConfig(disagreement="maybe"))
