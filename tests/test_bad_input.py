@@ -183,6 +183,9 @@ def test_depth_in_millimetres_or_raw_is_named(tmp_path):
 @pytest.mark.parametrize("damage, match", [
     (lambda h, d: h.pop("features"), "no features; this is not a map"),
     (lambda h, d: h["intrinsics"].update(width=0), "width must be a positive whole number"),
+    (lambda h, d: h["fusion"].update(default_alpha=None), "fusion.default_alpha is None, expected a number"),
+    (lambda h, d: h["fusion"].update(auto={"log_contrast": [0.0], "alpha": [2.0]}),
+     "fusion.auto is .* expected an auto-alpha table"),
     (lambda h, d: np.save(d / "points_w.npy", np.load(d / "points_w.npy").astype(np.float64)), "points_w.npy: dtype float64"),
     (lambda h, d: np.save(d / "descriptors.npy", np.load(d / "descriptors.npy").astype(np.int8)), "descriptors.npy: dtype int8"),
     (lambda h, d: np.save(d / "kp_offsets.npy", np.load(d / "kp_offsets.npy").astype(np.float64)), "kp_offsets.npy: dtype"),

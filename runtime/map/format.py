@@ -251,6 +251,22 @@ def _is_opt_dict(v) -> bool:
     return v is None or isinstance(v, dict)
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
+def _is_alpha_table(v) -> bool:
+    """An auto-alpha calibration (``retrieval.alpha.calibrate_alpha``) that ``auto_alpha`` can read, or null."""
+    if v is None:
+        return True
+    if not isinstance(v, dict):
+        return False
+    xs, ys = v.get("log_contrast"), v.get("alpha")
+    return (isinstance(xs, list) and isinstance(ys, list) and len(xs) == len(ys)
+            and all(_is_number(x) for x in xs) and all(_is_number(y) and 0.0 <= y <= 1.0 for y in ys)
+            and _is_number(v.get("valid_ref", 0.0)))
+
+
 # What the runtime reads of a header, each with the rule its value must meet (a path of keys, the
 # test, what the test asks for): a header that fails one is refused naming the field, instead of a
 # KeyError or AttributeError somewhere later.
@@ -278,7 +294,10 @@ OPTIONAL_RULES = (
     (("keyframes",), lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "a whole number"),
     (("precision",), lambda v: v in PRECISIONS, f"one of {', '.join(PRECISIONS)}"),
     (("fusion",), _is_opt_dict, "a section"),
-    (("fusion", "auto"), _is_opt_dict, "a section or null"),
+    # read per query by alpha auto, the default (retrieval.alpha.auto_alpha)
+    (("fusion", "auto"), _is_alpha_table, "an auto-alpha table (log_contrast and alpha lists) or null"),
+    # the weight alpha auto falls back to on a map without its calibration (localizer.Localizer)
+    (("fusion", "default_alpha"), lambda v: _is_number(v) and 0.0 <= v <= 1.0, "a number in [0, 1]"),
     (("scene",), _is_opt_dict, "a section"),
     (("scene", "median_depth"), lambda v: v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)
                                                         and np.isfinite(v) and v > 0), "a positive number or null"),

@@ -148,6 +148,12 @@ GATE_FRAMES = 16            # held-out keyframes of the gate calibration
 GATE_MARGIN = 2.0
 
 
+# Bounds the margin does not apply to: the depth-only pose's constraint is the smallest eigenvalue of
+# the query's own point-to-plane Hessian at the pose, a property of the geometry the query sees,
+# not of how near it is to its keyframes.
+GATE_MARGIN_FREE = ("min_constraint",)
+
+
 FAR_REL = 0.8               # wrong-place candidates: farther than this share of the map's median depth ...
 
 
@@ -204,9 +210,9 @@ def _shipped_threshold(name: str, method: str, conf) -> float:
 
 def _clears(kept: list[dict], method: str, conf, mult: dict) -> bool:
     """Whether every one of these (correct) attempts' evidence clears the thresholds that ``mult``
-    makes stricter by ``GATE_MARGIN``."""
+    makes stricter by ``GATE_MARGIN`` (those in ``GATE_MARGIN_FREE`` need only be passed)."""
     for name, v in mult.items():
-        if v == 1.0 or not kept:
+        if v == 1.0 or not kept or name in GATE_MARGIN_FREE:
             continue
         thr = _shipped_threshold(name, method, conf) * v
         vals = [float(ev[name]) for ev in kept]

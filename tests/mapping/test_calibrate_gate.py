@@ -42,3 +42,19 @@ def test_a_maximum_keeps_the_margin_above_the_correct_attempts():
     # x0.75 (0.06) keeps it out and stays above 2 x 0.025; x0.5 (0.04) would not
     assert got["multipliers"] == {"max_depth_violation": 0.75}
     assert conf.max_depth_violation * 0.75 >= GATE_MARGIN * 0.025
+
+
+def test_the_depth_only_constraint_needs_no_margin():
+    """The constraint is the query's own geometry (not its distance from the keyframes): a bound
+    the correct attempts pass, though not by GATE_MARGIN, may be taken to keep a wrong one out."""
+    conf = PoseConfig()
+
+    def icp(constraint: float) -> dict:
+        return {"min_fitness": 0.9, "max_rmse": 0.002, "max_violation": 0.0, "min_constraint": constraint,
+                "constraint_rot": 1.0, "min_rival_margin": 0.5}
+
+    correct = [icp(c) for c in (0.05, 0.08, 0.1, 0.2)]
+    attempts = [("icp", ev, True) for ev in correct] + [("icp", icp(0.035), False)]
+    got = _choose_gate(attempts, conf)["icp"]
+    assert got["multipliers"] == {"min_constraint": 1.5} and got["chosen"] == {"correct": 4, "wrong": 0}
+    assert 0.05 < GATE_MARGIN * conf.icp.min_constraint * 1.5
