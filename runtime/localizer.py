@@ -156,12 +156,9 @@ class Localizer:
         self.topk = int(config.topk)
         self.calibration = (rmap.header.get("fusion") or {}).get("auto")
         self.alpha = config.alpha
-        self.alpha_note = "the map's calibration" if config.alpha == "auto" else "fixed"
         if config.alpha == "auto" and not self.calibration:
             # a map built with --no-calibrate, or too small to calibrate: its stored default weight
             self.alpha = float((rmap.header.get("fusion") or {}).get("default_alpha", 0.5))
-            self.alpha_note = ("the map has no auto-alpha calibration (reloc-map calibrate MAP makes one), "
-                               "so its default")
             _log.warning("%s: alpha auto needs the map's calibration and it has none; alpha %.2f is used "
                          "(reloc-map calibrate MAP makes one)", rmap.path, self.alpha)
         # The pose stage pools as many candidates as are retrieved.
@@ -260,7 +257,9 @@ class Localizer:
         return (f"engine {self.engine or 'none (classical features)'}, models {self.precision}, local features "
                 f"{self.map.header['features']['backend']} at "
                 + (f"{side} px (longer side)" if side else "the frames' size")
-                + f", alpha {self.alpha if self.alpha == 'auto' else format(self.alpha, 'g')} ({self.alpha_note})"
+                + (", alpha auto (the map's calibration)" if self.alpha == "auto" else
+                   f", alpha {self.alpha:g} (the map has no auto-alpha calibration, so its default)"
+                   if self.config.alpha == "auto" else f", alpha {self.alpha:g} (fixed)")
                 + f", {'parallel stages' if self.parallel else 'one stage after the other'}, budget "
                 + (f"{budget:g} ms per frame" if budget else "none"))
 

@@ -299,8 +299,7 @@ OPTIONAL_RULES = (
     # the weight alpha auto falls back to on a map without its calibration (localizer.Localizer)
     (("fusion", "default_alpha"), lambda v: _is_number(v) and 0.0 <= v <= 1.0, "a number in [0, 1]"),
     (("scene",), _is_opt_dict, "a section"),
-    (("scene", "median_depth"), lambda v: v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                        and np.isfinite(v) and v > 0), "a positive number or null"),
+    (("scene", "median_depth"), lambda v: v is None or (_is_number(v) and v > 0), "a positive number or null"),
     (("pose_reference",), _is_opt_dict, "a section"),
     (("pose_gate",), _is_opt_dict, "a section"),
     (("checksums",), _is_opt_dict, "a section"),

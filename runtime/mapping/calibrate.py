@@ -204,17 +204,13 @@ def _passes(ev: dict, method: str, conf, mult: dict) -> bool:
             and ev["min_rival_margin"] >= c.min_rival_margin * mult.get("min_rival_margin", 1.0))
 
 
-def _shipped_threshold(name: str, method: str, conf) -> float:
-    return float(getattr(conf if method == "kabsch" else conf.icp, name))
-
-
 def _clears(kept: list[dict], method: str, conf, mult: dict) -> bool:
     """Whether every one of these (correct) attempts' evidence clears the thresholds that ``mult``
     makes stricter by ``GATE_MARGIN`` (those in ``GATE_MARGIN_FREE`` need only be passed)."""
     for name, v in mult.items():
         if v == 1.0 or not kept or name in GATE_MARGIN_FREE:
             continue
-        thr = _shipped_threshold(name, method, conf) * v
+        thr = float(getattr(conf if method == "kabsch" else conf.icp, name)) * v
         vals = [float(ev[name]) for ev in kept]
         if name.startswith("min_") and min(vals) < GATE_MARGIN * thr:
             return False
