@@ -328,14 +328,24 @@ def _scene(query_depth, intrinsics, candidates, conf, scene: DepthQuery | None) 
     return scene if scene is not None else DepthQuery(query_depth, intrinsics, candidates, conf)
 
 
-def _associate(Pw: np.ndarray, st: _Stack, thr: float, proj=None):
+def _associate(Pw: np.ndarray, st: _Stack, thr: float, proj=None, groups: int = 1):
     """Source indices, target points and normals of the projective associations closer than thr
-    (a source point may associate in several keyframes)."""
-    z, inside, pix = proj if proj is not None else st.project(Pw)
+    (a source point may associate in several keyframes). ``groups`` > 1: ``Pw`` is that many
+    equal blocks of points (one pose hypothesis each), and the associations come block by block,
+    each block's in the order a block alone would give (keyframe, then point)."""
+    _, inside, pix = proj if proj is not None else st.project(Pw)
+    n = inside.shape[1] // groups
+    if groups > 1:
+        # (keyframe, block, point) -> (block, keyframe, point)
+        K = inside.shape[0]
+        inside = inside.reshape(K, groups, n).transpose(1, 0, 2).reshape(groups * K, n)
+        pix = pix.reshape(K, groups, n).transpose(1, 0, 2).reshape(groups * K, n)
     # gathers by ``take`` on flat indices: the same rows in the same order as boolean and fancy
     # indexing, in half the time (BENCHMARKS.md, "Session 9")
     flat = np.flatnonzero(inside)
-    i = flat % inside.shape[1]
+    i = flat % n
+    if groups > 1:
+        i += flat // (inside.shape[0] // groups * n) * n
     qn = st.PN.take(pix.ravel().take(flat), axis=0)
     d = Pw.take(i, axis=0) - qn[:, :3]
     close = np.einsum("ij,ij->i", d, d) < thr * thr       # False where the target normal is invalid
@@ -373,25 +383,48 @@ def _jacobian(d: np.ndarray, n: np.ndarray) -> np.ndarray:
 def _gn_step(Pw: np.ndarray, assoc, huber: float, center: np.ndarray, zsrc: np.ndarray | None = None):
     """One Gauss-Newton step of the point-to-plane error; returns (delta 6-vector, H, residuals).
     With ``zsrc`` (the source points' ranges) each residual is weighted by (sigma(1 m) / sigma(z))^2."""
+    return _gn_steps(Pw, assoc, huber, center[None], zsrc)[0]
+
+
+def _gn_steps(Pw: np.ndarray, assoc, huber: float, centers: np.ndarray, zsrc: np.ndarray | None = None):
+    """``_gn_step`` of each of ``len(centers)`` equal blocks of ``Pw`` (one hypothesis each, the
+    associations block by block as ``_associate(..., groups=)`` gives them) in one pass over the
+    rows; each block's sums are its own rows' alone, so a block comes out as it would alone.
+    ``zsrc``: the ranges of one block's points."""
     idx, q, n = assoc
-    if len(idx) == 0:
-        return None, None, np.zeros(0)
+    G = len(centers)
+    N = len(Pw) // G
     p = Pw.take(idx, axis=0)                       # rows by ``take``: the same as Pw[idx], 4x faster
     r = np.einsum("ij,ij->i", p - q, n)
-    J = _jacobian(p - center, n)
+    if G > 1:
+        block = idx // N
+        J = _jacobian(p - centers.take(block, axis=0), n)
+        ends = np.searchsorted(block, np.arange(G + 1))
+    else:
+        J = _jacobian(p - centers[0], n)
+        ends = (0, len(idx))
     a = np.abs(r)
     w = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12))
     if zsrc is not None:
-        w = w * (depth_sigma(1.0) / depth_sigma(zsrc.take(idx))) ** 2
+        w = w * (depth_sigma(1.0) / depth_sigma(zsrc.take(idx % N if G > 1 else idx))) ** 2
     Jw = J * w[:, None]
-    H = Jw.T @ J
-    g = Jw.T @ r
-    H_d = H + 1e-6 * np.trace(H) / 6 * np.eye(6)
-    try:
-        delta = -np.linalg.solve(H_d, g)
-    except np.linalg.LinAlgError:
-        return None, H, r
-    return delta, H, r
+    out = []
+    for b in range(G):
+        s, e = ends[b], ends[b + 1]
+        if e == s:
+            out.append((None, None, np.zeros(0)))
+            continue
+        Jb, Jwb, rb = (J, Jw, r) if G == 1 else (J[s:e], Jw[s:e], r[s:e])
+        H = Jwb.T @ Jb
+        g = Jwb.T @ rb
+        H_d = H + 1e-6 * np.trace(H) / 6 * np.eye(6)
+        try:
+            delta = -np.linalg.solve(H_d, g)
+        except np.linalg.LinAlgError:
+            out.append((None, H, rb))
+            continue
+        out.append((delta, H, rb))
+    return out
 
 
 def _apply(T: np.ndarray, delta: np.ndarray, center: np.ndarray) -> np.ndarray:
@@ -403,20 +436,37 @@ def _apply(T: np.ndarray, delta: np.ndarray, center: np.ndarray) -> np.ndarray:
 def align(src_cam: np.ndarray, targets, T_init: np.ndarray, threshold: float, iterations: int,
           huber: float = 0.02, noise_weights: bool = False, tolerance: float = 1e-4) -> np.ndarray:
     """Point-to-plane ICP of camera-frame points against the targets from T_init; returns T_wc."""
+    return align_many(src_cam, targets, [T_init], threshold, iterations, huber, noise_weights, tolerance)[0]
+
+
+def align_many(src_cam: np.ndarray, targets, T_inits, threshold: float, iterations: int,
+               huber: float = 0.02, noise_weights: bool = False, tolerance: float = 1e-4) -> list:
+    """``align`` from each of several starting poses, the hypotheses still moving stepped together
+    (one projection and association for all of them a step): each ends where ``align`` alone
+    would take it. Returns the T_wc in the order of ``T_inits``."""
     st = _stack(targets)
-    T = np.asarray(T_init, np.float64).copy()
+    Ts = [np.asarray(T, np.float64).copy() for T in T_inits]
     zsrc = np.linalg.norm(src_cam, axis=1) if noise_weights else None
+    N = len(src_cam)
+    moving = list(range(len(Ts)))
     for _ in range(int(iterations)):
-        Pw = transform(T, src_cam)
-        assoc = _associate(Pw, st, threshold)
-        center = Pw.mean(0)
-        delta, _, r = _gn_step(Pw, assoc, huber, center, zsrc)
-        if delta is None or len(r) < 6:
+        if not moving:
             break
-        T = _apply(T, delta, center)
-        if np.linalg.norm(delta[:3]) < tolerance and np.linalg.norm(delta[3:]) < tolerance:
-            break
-    return T
+        G = len(moving)
+        Pw = transform(Ts[moving[0]], src_cam) if G == 1 else \
+            np.concatenate([transform(Ts[h], src_cam) for h in moving])
+        assoc = _associate(Pw, st, threshold, groups=G)
+        centers = Pw.mean(0)[None] if G == 1 else np.stack([Pw[b * N:(b + 1) * N].mean(0) for b in range(G)])
+        still = []
+        for b, (delta, _, r) in enumerate(_gn_steps(Pw, assoc, huber, centers, zsrc)):
+            h = moving[b]
+            if delta is None or len(r) < 6:
+                continue
+            Ts[h] = _apply(Ts[h], delta, centers[b])
+            if not (np.linalg.norm(delta[:3]) < tolerance and np.linalg.norm(delta[3:]) < tolerance):
+                still.append(h)
+        moving = still
+    return Ts
 
 
 def _skew(a: np.ndarray) -> np.ndarray:
@@ -524,31 +574,52 @@ def _same_pose(A: np.ndarray, B: np.ndarray, t: float = 0.03, deg: float = 2.0) 
     return float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < t and rotation_error_deg(A, B) < deg
 
 
-def _quick_score(src: np.ndarray, st: _Stack, T: np.ndarray, thr: float, free_space: tuple = (0.05, 0.03)) -> float:
-    """Share of points near a keyframe surface minus share in keyframe free space (no ICP)."""
-    Pw = transform(T, src)
+def _surface_tests(src: np.ndarray, st: _Stack, Ts, thr: float, free_space: tuple) -> tuple:
+    """For the points ``src`` seen from each pose of ``Ts`` at once: (on a keyframe surface within
+    ``thr``, seen by a keyframe, in a keyframe's free space), each (len(Ts), len(src)) bool."""
+    Pw = np.concatenate([transform(T, src) for T in Ts])
     proj = st.project(Pw)
     on = np.zeros(len(Pw), bool)
     on[_associate(Pw, st, thr, proj)[0]] = True
-    _, bad = _free_space(st, proj, *free_space)
-    return float(on.mean() - (bad & ~on).mean())
+    seen, bad = _free_space(st, proj, *free_space)
+    shape = (len(Ts), len(src))
+    return on.reshape(shape), seen.reshape(shape), bad.reshape(shape)
+
+
+def _quick_scores(src: np.ndarray, st: _Stack, Ts, thr: float, free_space: tuple = (0.05, 0.03)) -> list:
+    """Per pose: share of points near a keyframe surface minus share in keyframe free space (no ICP)."""
+    on, _, bad = _surface_tests(src, st, Ts, thr, free_space)
+    return [float(o.mean() - (b & ~o).mean()) for o, b in zip(on, bad)]
+
+
+def _fit_scores(src: np.ndarray, st: _Stack, Ts, thr: float, free_space: tuple) -> list:
+    """Per pose: ``evaluate``'s fitness minus its violation, the ranking of the hypotheses."""
+    on, seen, bad = _surface_tests(src, st, Ts, thr, free_space)
+    out = []
+    for o, v, b in zip(on, seen, bad):
+        n_vis = int(v.sum())
+        out.append(float(o.mean()) - (float((b & ~o).sum() / n_vis) if n_vis else 1.0))
+    return out
 
 
 def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.Generator) -> list:
     """Translated copies of the first candidates' poses (a 3x3x3 grid of ``search_step`` in each
-    candidate's camera frame), the ``search_keep`` best by ``_quick_score``."""
+    candidate's camera frame), the ``search_keep`` best by ``_quick_scores``."""
     if conf.search_step <= 0 or conf.search_keep <= 0:
         return []
     pts = _subsample(src, conf.search_points, rng)
     s = conf.search_step
     offs = [np.array(o) for o in np.stack(np.meshgrid([-s, 0, s], [-s, 0, s], [-s, 0, s]), -1).reshape(-1, 3)
             if np.any(o)]
-    scored = []
+    poses = []
     for tg in targets.targets[: conf.search_candidates]:
         for o in offs:
             T = tg.T_wc.copy()
             T[:3, 3] += tg.T_wc[:3, :3] @ o
-            scored.append((_quick_score(pts, targets, T, 2 * conf.thresholds[1], _fs(conf)), T))
+            poses.append(T)
+    if not poses:
+        return []
+    scored = list(zip(_quick_scores(pts, targets, poses, 2 * conf.thresholds[1], _fs(conf)), poses))
     scored.sort(key=lambda x: -x[0])
     return [T for _, T in scored[: conf.search_keep]]
 
@@ -580,20 +651,19 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     for r, its in enumerate(per_round):
         if r:
             scored = scored[: max(conf.keep_after_coarse, (len(scored) + 1) // 2)]
-        out = []
-        for _, h in scored:
-            deadline.check("a depth-only hypothesis")
-            T = align(levels[0], targets, h, conf.thresholds[0], int(its), conf.huber, conf.noise_weights,
-                      conf.tolerance)
-            ev = evaluate(levels[0], targets, T, conf.thresholds[-1] * 2, _fs(conf))
-            out.append((ev["fitness"] - ev["violation"], T))
+        # the round's hypotheses stepped together (``align_many``: each as it would go alone)
+        deadline.check("a depth-only hypothesis")
+        Ts = align_many(levels[0], targets, [h for _, h in scored], conf.thresholds[0], int(its), conf.huber,
+                        conf.noise_weights, conf.tolerance)
+        out = list(zip(_fit_scores(levels[0], targets, Ts, conf.thresholds[-1] * 2, _fs(conf)), Ts))
         scored = sorted(out, key=lambda x: -x[0])
+    deadline.check("a depth-only refinement")
+    Ts = [T for _, T in scored[: max(conf.keep_after_coarse, 1)]]
+    for lvl in range(1, len(levels)):
+        Ts = align_many(levels[lvl], targets, Ts, conf.thresholds[lvl], conf.iterations[lvl], conf.huber,
+                        conf.noise_weights, conf.tolerance)
     finals = []
-    for _, T in scored[: max(conf.keep_after_coarse, 1)]:
-        deadline.check("a depth-only refinement")
-        for lvl in range(1, len(levels)):
-            T = align(levels[lvl], targets, T, conf.thresholds[lvl], conf.iterations[lvl], conf.huber,
-                      conf.noise_weights, conf.tolerance)
+    for T in Ts:
         ev = evaluate(levels[-1], targets, T, conf.inlier_distance, _fs(conf), information=True)
         finals.append((ev["fitness"] - ev["violation"], T, ev))
     finals.sort(key=lambda x: -x[0])

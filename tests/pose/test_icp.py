@@ -11,7 +11,12 @@ from rgbd_reloc.runtime.pose.config import PoseConfig
 from rgbd_reloc.runtime.pose.estimate import estimate_pose
 from rgbd_reloc.runtime.pose.icp import (
     IcpConfig,
+    _Stack,
+    _fit_scores,
+    _quick_scores,
     _target,
+    align,
+    align_many,
     downsample_depth,
     evaluate,
     localize_depth,
@@ -130,3 +135,31 @@ def test_estimate_pose_uses_icp_without_colour_features(scene):
     est = estimate_pose(Features.empty(128), np.zeros_like(scene["depth"]), q.intrinsics, scene["near"],
                         PoseConfig())
     assert not est.ok and "no depth" in est.reason
+
+
+def test_hypotheses_stepped_together_end_as_each_alone(scene):
+    """``align_many`` (the depth-only fallback's hypotheses in one projection a step) gives every
+    hypothesis the very pose ``align`` gives it alone, and the batched scores are ``evaluate``'s,
+    bit for bit: the shared steps change the time, not the answer."""
+    q = scene["q"]
+    conf = IcpConfig()
+    st = _Stack([_target(v) for v in scene["near"] + scene["far"]])
+    src = query_points(scene["depth"], q.intrinsics, 16)
+    rng = np.random.default_rng(3)
+    starts = [se3(rotvec_to_R(np.radians(rng.normal(0, 4, 3))), rng.normal(0, 0.08, 3)) @ q.pose for _ in range(6)]
+    starts.append(scene["far"][0].T_wc)          # a start at the wrong place: it converges elsewhere
+    for iterations, tol in ((10, conf.tolerance), (4, 0.0)):
+        together = align_many(src, st, starts, conf.thresholds[0], iterations, conf.huber, True, tol)
+        alone = [align(src, st, T, conf.thresholds[0], iterations, conf.huber, True, tol) for T in starts]
+        for a, b in zip(together, alone):
+            assert np.array_equal(a, b)
+    # the starts ended in different places: the test compares hypotheses that moved apart
+    assert max(translation_error(a, q.pose) for a in together) > 0.3 > min(translation_error(a, q.pose) for a in together)
+    fs = (conf.free_space_margin, conf.free_space_rel)
+    scores = _fit_scores(src, st, together, conf.inlier_distance, fs)
+    for s, T in zip(scores, together):
+        ev = evaluate(src, st, T, conf.inlier_distance, fs)
+        assert s == ev["fitness"] - ev["violation"]
+    assert max(scores) > 0.7 and min(scores) < 0.5
+    quick = _quick_scores(src, st, together, conf.inlier_distance, fs)
+    assert [np.argsort(quick)[-1]] == [np.argsort(scores)[-1]]
