@@ -132,6 +132,7 @@ def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, 
     if viz_dir:
         from .eval.viz import match_image, write_png
         viz = Path(viz_dir)
+    t_loop, n_loop = time.perf_counter(), 0
     with open(res_path, "a") as f:
         for fr in progress(todo, desc="localize", total=len(todo)):
             if stop():
@@ -149,6 +150,8 @@ def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, 
             f.write(json.dumps(rec) + "\n")
             f.flush()
             done.add(fr.name)
+            n_loop += 1
+    loop_ms = (time.perf_counter() - t_loop) * 1e3
     results, stage_times = _summary_records(res_path, [f.name for f in frames if f.name in done])
     with open(out / "poses.txt", "w") as f:
         for r in results:
@@ -164,8 +167,12 @@ def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, 
                     "errors": sum(r.get("status") == "error" for r in results), "map_load_ms": round(load_ms, 1),
                     "stopped": bool(stop()), "first_error": next((r.get("reason", "") for r in results
                                                                   if r.get("status") == "error"), None)})
-    summary["timings_ms"] = {k: {"median": round(float(np.median(v)), 2), "mean": round(float(np.mean(v)), 2)}
+    summary["timings_ms"] = {k: {"median": round(float(np.median(v)), 2), "mean": round(float(np.mean(v)), 2),
+                                 "p90": round(float(np.percentile(v, 90)), 2), "max": round(float(np.max(v)), 2)}
                              for k, v in sorted(stage_times.items())}
+    # the loop's own wall clock per frame of this run (reading, localizing, writing results.jsonl):
+    # what a caller waits per frame, against the frames' own ``total`` (from the decode to the pose)
+    summary["wall_ms_per_frame"] = round(loop_ms / n_loop, 2) if n_loop else None
     reasons = {}
     for r in results:
         if not r.get("ok"):

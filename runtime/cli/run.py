@@ -112,7 +112,10 @@ def _report(s: dict, queries, where: str) -> int:
         print("stopped before the end; the same command resumes", file=sys.stderr)
     t = s.get("timings_ms", {}).get("total")
     if t:
-        print(f"time per frame: median {t['median']:.0f} ms, mean {t['mean']:.0f} ms")
+        wall = s.get("wall_ms_per_frame")
+        loop = f"; wall clock {wall:.0f} ms per frame of this run (reading and writing included)" if wall else ""
+        print(f"time per frame: median {t['median']:.0f} ms, mean {t['mean']:.0f} ms, p90 {t['p90']:.0f} ms, "
+              f"max {t['max']:.0f} ms{loop}")
     if "metrics" in s:
         label = (f"{Path(queries).resolve().parent.name}/{Path(queries).name} {s['features']} {s['precision']} "
                  f"alpha={s['alpha']}")

@@ -49,6 +49,11 @@ def test_run_writes_outputs_and_scores(split, tmp_path, capsys):
     m = summary["metrics"]
     assert m["queries"] == 10 and m["success_5cm_5deg"] >= 0.8 and m["precision_5cm_5deg"] >= 0.8
     assert m["recall_at_5"] >= 0.8
+    # the loop's wall clock holds every frame's own total (and the drawings of --viz besides)
+    t = summary["timings_ms"]["total"]
+    assert t["median"] <= t["p90"] <= t["max"]
+    assert summary["wall_ms_per_frame"] >= sum(r["timings_ms"]["total"] for r in res) / len(res)
+    assert f"max {t['max']:.0f} ms; wall clock {summary['wall_ms_per_frame']:.0f} ms per frame" in printed.out
     ts, poses = read_tum_trajectory(out / "poses.txt")
     assert len(ts) == summary["localized"] == sum(r["ok"] for r in res)
     q = open_frames(query)
