@@ -4,16 +4,22 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from rgbd_reloc.runtime.core.camera import Intrinsics
-from rgbd_reloc.runtime.core.geometry import backproject_depth, rotation_error_deg, rotvec_to_R, se3, translation_error
+from rgbd_reloc.runtime.core.geometry import (
+    backproject_depth,
+    rotation_error_deg,
+    rotvec_to_R,
+    se3,
+    translation_error,
+)
 from rgbd_reloc.runtime.features.base import Features
 from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.pose.config import PoseConfig
 from rgbd_reloc.runtime.pose.estimate import estimate_pose
 from rgbd_reloc.runtime.pose.icp import (
     IcpConfig,
-    _Stack,
     _fit_scores,
     _quick_scores,
+    _Stack,
     _target,
     align,
     align_many,
