@@ -3,7 +3,7 @@
     deadline = Deadline(150.0)            # milliseconds from now; None or 0: no budget
     deadline.check("depth-only fallback") # raises BudgetExceeded once the budget is spent
 
-Each stage asks before it starts (and the long depth-only fallback before each of its ICP runs),
+Each stage asks before it starts (and the long depth-only fallback before each of its rounds),
 so a frame ends at most one step past its budget: "not localized (budget)" rather than late.
 """
 from __future__ import annotations

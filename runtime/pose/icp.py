@@ -628,7 +628,8 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
                    extra_hypotheses=None, scene: DepthQuery | None = None, deadline: Deadline = NO_DEADLINE) -> IcpResult:
     """Depth-only pose of the query against the candidates' depth (module doc); gated. ``scene``:
     the same query and candidates already prepared (``DepthQuery``). ``deadline`` is asked before
-    each ICP run (``core.budget``: it raises ``BudgetExceeded`` once the frame's budget is spent)."""
+    the grid, each coarse round and the fine levels (``core.budget``: it raises ``BudgetExceeded``
+    once the frame's budget is spent)."""
     conf = conf or IcpConfig()
     sc = _scene(query_depth, intrinsics, candidates, conf, scene)
     if sc.stack is None:

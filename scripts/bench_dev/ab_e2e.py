@@ -43,15 +43,21 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ref", required=True, help="the commit to compare the work tree against")
-    ap.add_argument("--map", default="/tmp/maps/kh-xfeat-hybrid", help="map folder")
+    ap.add_argument("--map", default="/tmp/maps/kh-xfeat-hybrid",
+                    help="map folder, or a frame directory whose cached map (reloc-run's) to use")
     ap.add_argument("--queries", default="/tmp/splits/kitchen-hard/query", help="query frame directory")
     ap.add_argument("--limit", type=int, default=100, help="queries, spread over the folder")
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args(argv)
 
+    from rgbd_reloc.runtime.core.cpu import cpu_model
     from rgbd_reloc.runtime.core.geometry import rotation_error_deg, translation_error
     from rgbd_reloc.runtime.io.frames import open_frames
     from rgbd_reloc.runtime.localizer import Localizer
+    from rgbd_reloc.runtime.mapping.cache import default_cache_dir, resolve_map
+
+    print(f"CPU: {cpu_model()}")
+    args.map = str(resolve_map(args.map, None, None, default_cache_dir()))
 
     with tempfile.TemporaryDirectory() as tmp:
         ref_loc, ref_frames = load_ref(args.ref, Path(tmp))
