@@ -74,6 +74,14 @@ ICP_LENGTHS = ("thresholds", "search_step", "max_range", "huber", "inlier_distan
                "max_refine_shift", "free_space_margin")
 
 
+# The depth-only pose is not attempted when the query's own surfaces constrain the translation less
+# than this share of the map's ``min_constraint``: the gate's constraint is that of the surfaces the
+# query's points meet at the final pose, the same surfaces seen by the keyframes, and no alignment
+# makes a wall or two planes pin down three translations. A ratio of the map's own bound, so
+# scale-free (the data behind it: BENCHMARKS.md "Session 12").
+OWN_CONSTRAINT_SHARE = 0.6
+
+
 def scaled_icp(conf: IcpConfig, s: float) -> IcpConfig:
     """``conf`` with every length of ``ICP_LENGTHS`` multiplied by ``s``."""
     kw = {}
@@ -310,6 +318,26 @@ class DepthQuery:
         (computed once: refinement, depth check and the depth-only fallback all ask)."""
         return (self.depth is not None and bool((np.asarray(self.depth) > 0).any())
                 and any(_has_depth(c) for c in self.candidates))
+
+    @cached_property
+    def own_constraint(self) -> float | None:
+        """The query's own surfaces' translation constraint, whatever the pose: the smallest
+        eigenvalue of the mean n n^T of its normals, at the candidates' target resolution (the
+        normals the keyframes' targets have of the same surfaces). None when there are too few."""
+        tg = next((c.depth_intrinsics for c in self.candidates if _has_depth(c)), None)
+        if tg is None or self.depth is None:
+            return None
+        f = max(2, int(round(self.intrinsics.width / tg.width)))
+        f -= f % 2
+        try:
+            small, sintr = downsample_depth(self.depth, self.intrinsics, f)
+        except ValueError:          # a query too small for the factor
+            return None
+        _, N, valid = _planes(small, sintr)
+        n = N[:, valid].astype(np.float64)
+        if n.shape[1] < 50:
+            return None
+        return float(np.linalg.eigvalsh(n @ n.T / n.shape[1])[0])
 
     def points(self, stride: int) -> np.ndarray:
         """``query_points`` of the query depth at this stride (computed once)."""
@@ -641,6 +669,11 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     levels = [_subsample(sc.points(s), conf.max_points, rng) for s in conf.strides]
     if len(levels[-1]) < 50:
         return IcpResult(False, None, reason=f"too little valid query depth ({len(levels[-1])} points)")
+    own = sc.own_constraint
+    if own is not None and own < OWN_CONSTRAINT_SHARE * conf.min_constraint:
+        return IcpResult(False, None, details={"own_constraint": own},
+                         reason=f"geometry leaves the pose unconstrained (the query's own surfaces: {own:.3f} < "
+                                f"{OWN_CONSTRAINT_SHARE:g} x {conf.min_constraint:.3f}; not aligned)")
     hyps = [t.T_wc.copy() for t in targets.targets] + [np.asarray(h, np.float64) for h in (extra_hypotheses or [])]
     deadline.check("the depth-only fallback")
     hyps += _grid_hypotheses(levels[0], targets, conf, rng)
@@ -677,7 +710,7 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     res = IcpResult(False, T, fitness=ev["fitness"], rmse=ev["rmse"], violation=ev["violation"],
                     constraint=ev["constraint"], inliers=ev["inliers"], num_points=ev["points"],
                     agreeing=agreeing, details={**ev, "agreeing": agreeing, "hypotheses": len(hyps),
-                                                "rival_margin": float(best - rival)})
+                                                "rival_margin": float(best - rival), "own_constraint": own})
     res.confidence = float(max(0.0, min(1.0, (ev["fitness"] - conf.min_fitness) / max(1 - conf.min_fitness, 1e-6)))
                            * max(0.0, 1.0 - ev["violation"] / max(conf.max_violation, 1e-6) / 2))
     if ev["fitness"] < conf.min_fitness:

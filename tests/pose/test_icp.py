@@ -1,6 +1,8 @@
 """Depth-only pose: small depth images, normals, point-to-plane ICP and its gate on real kitchen depth."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from rgbd_reloc.runtime.core.camera import Intrinsics
@@ -16,6 +18,8 @@ from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.pose.config import PoseConfig
 from rgbd_reloc.runtime.pose.estimate import estimate_pose
 from rgbd_reloc.runtime.pose.icp import (
+    OWN_CONSTRAINT_SHARE,
+    DepthQuery,
     IcpConfig,
     _fit_scores,
     _quick_scores,
@@ -169,3 +173,27 @@ def test_hypotheses_stepped_together_end_as_each_alone(scene):
     assert max(scores) > 0.7 and min(scores) < 0.5
     quick = _quick_scores(src, st, together, conf.inlier_distance, fs)
     assert [np.argsort(quick)[-1]] == [np.argsort(scores)[-1]]
+
+
+def test_a_query_of_one_plane_is_refused_before_any_alignment(scene):
+    """The query's own surfaces bound what any alignment can constrain: one wall constrains one
+    translation, so the depth-only pose is refused at once (no hypothesis aligned, no pose
+    returned); the kitchen query, whose surfaces face every way, is aligned and localized as
+    before, and with the bound off (the calibration's relaxed gate) nothing is refused early."""
+    q = scene["q"]
+    conf = IcpConfig()
+    wall, _ = _plane_depth(q.intrinsics, n=(0.05, 0.02, -1.0), d=1.5)
+    own_wall = DepthQuery(wall, q.intrinsics, scene["near"]).own_constraint
+    own_kitchen = DepthQuery(scene["depth"], q.intrinsics, scene["near"]).own_constraint
+    assert own_wall < 1e-6 and own_kitchen > 2 * conf.min_constraint
+    r = localize_depth(wall, q.intrinsics, scene["near"], conf)
+    assert not r.ok and r.T_wc is None and "own surfaces" in r.reason and "hypotheses" not in r.details
+    assert r.details["own_constraint"] == own_wall
+    r = localize_depth(scene["depth"], q.intrinsics, scene["near"], conf)
+    assert r.ok and r.details["own_constraint"] == own_kitchen
+    relaxed = localize_depth(wall, q.intrinsics, scene["near"], replace(conf, min_constraint=0.0))
+    assert relaxed.T_wc is not None and relaxed.details["hypotheses"] >= len(scene["near"])
+    # the share is of the map's own bound: a bound just above the kitchen's own value refuses it too
+    r = localize_depth(scene["depth"], q.intrinsics, scene["near"],
+                       replace(conf, min_constraint=1.01 * own_kitchen / OWN_CONSTRAINT_SHARE))
+    assert not r.ok and "own surfaces" in r.reason
