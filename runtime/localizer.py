@@ -493,7 +493,7 @@ def _decision(est, conf: PoseConfig) -> dict:
         d["depth_check"] = {"fitness": float(det["depth_fitness"]), "violation": float(det["depth_violation"])}
     if est.method == "icp":
         d["depth_only"] = {k: det[k] for k in ("fitness", "rmse", "violation", "constraint", "constraint_rot",
-                                                "agreeing", "rival_margin", "own_constraint")
+                                                "agreeing", "rival_margin", "own_constraint", "source")
                            if det.get(k) is not None}
     if det.get("icp_refined") and det.get("T_unrefined") is not None:
         d["pose_unrefined"] = np.asarray(det["T_unrefined"])

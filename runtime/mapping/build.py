@@ -173,8 +173,8 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         from ..pose.config import pose_preset, scale_factor, scaled
         from .resolution import choose_side
         ref = pose_preset("default").ref_depth
-        confs = [replace(scaled(pose_preset(name), scale_factor(median or ref, ref)), refine_check=True)
-                 for name in ("default", "baseline")]
+        confs = [replace(scaled(pose_preset(name), scale_factor(median or ref, ref)), refine_check=True,
+                         disagreement_fallback="search") for name in ("default", "baseline")]
         side_choice = choose_side(local.views(arrays, small_intr), local_small.views(arrays, small_intr),
                                   lambda k: (kfs[k].color(), kfs[k].depth()), intr, extractor, small, confs,
                                   median or ref, small.max_side, seed=seed, progress=progress)

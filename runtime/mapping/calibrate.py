@@ -46,7 +46,9 @@ def calibrate(rmap, frame_of, extractor, seed: int = 0, progress=None, conf=None
     resolution); ``extractor``: the map's local features; ``conf``: the shipped pose configuration
     (None: ``PoseConfig()``), scaled here to the map's median depth."""
     from ..pose.config import PoseConfig, scale_factor, scaled
-    conf = conf or PoseConfig()
+    # the depth-only search where colour and depth disagree, as when these calibrations were chosen
+    # (PoseConfig.disagreement_fallback)
+    conf = replace(conf or PoseConfig(), disagreement_fallback="search")
     med = rmap.median_depth() or conf.ref_depth
     conf = scaled(conf, scale_factor(med, conf.ref_depth))
     views = [keyframe_view(rmap, k) for k in range(len(rmap))]

@@ -88,6 +88,12 @@ class PoseConfig:
     # pose (the depth-only fallback may still answer), "features" the feature pose, as before session
     # 11 (such feature poses were mostly wrong: docs/pose.md, BENCHMARKS.md "Session 11")
     disagreement: str = "refuse"
+    # ... and then, of a refused pose whose refinement stayed within those limits: "refinement" gates
+    # the refinement (the depth's own pose at the place the colour's keypoints found) as a depth-only
+    # pose before any search over places, the search running only when it fails; "search" runs the
+    # depth-only search at once, as before session 12 (map calibration keeps that: its choices were
+    # made with it). BENCHMARKS.md "Session 12"
+    disagreement_fallback: str = "refinement"
 
 
 # The PoseConfig fields that are lengths in metres at ``PoseConfig.ref_depth`` (see ``for_query``).

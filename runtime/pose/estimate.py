@@ -45,7 +45,14 @@ from ..core.geometry import (
 from ..features.base import Features
 from .config import PoseConfig, for_query
 from .covariance import pixel_information, point_information
-from .icp import DepthQuery, depth_evidence, localize_depth, refine_joint, refine_pose
+from .icp import (
+    DepthQuery,
+    depth_evidence,
+    depth_pose_at,
+    localize_depth,
+    refine_joint,
+    refine_pose,
+)
 from .matching import match_descriptors
 
 
@@ -204,6 +211,9 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
         raise InputError(f"PoseConfig.refused_refinement must be rotation, pnp or kabsch, got {conf.refused_refinement!r}")
     if conf.disagreement not in ("refuse", "features"):
         raise InputError(f"PoseConfig.disagreement must be refuse or features, got {conf.disagreement!r}")
+    if conf.disagreement_fallback not in ("refinement", "search"):
+        raise InputError("PoseConfig.disagreement_fallback must be refinement or search, got "
+                         f"{conf.disagreement_fallback!r}")
     if conf.refine_targets not in ("support", "all"):
         raise InputError(f"PoseConfig.refine_targets must be support or all, got {conf.refine_targets!r}")
     cands = list(candidates)[: max(conf.topk, 1)]
@@ -233,8 +243,15 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
         init = None
         if est is not None and est.T_attempt is not None and est.inliers >= conf.icp.min_feature_inliers_as_seed:
             init = [est.T_attempt]
-        r = localize_depth(query_depth, intrinsics, cands, conf.icp, extra_hypotheses=init, scene=scene,
-                           deadline=deadline)
+        # colour and depth disagreed at a place the colour's keypoints settled: the depth's own pose
+        # there (the refinement) is gated as a depth-only pose first, without a search over places;
+        # only when it fails does the search run
+        T_dep = (est.details.get("T_depth") if est is not None and conf.disagreement_fallback == "refinement"
+                 else None)
+        r = depth_pose_at(query_depth, intrinsics, cands, T_dep, conf.icp, scene=scene) if T_dep is not None else None
+        if r is None or not r.ok:
+            r = localize_depth(query_depth, intrinsics, cands, conf.icp, extra_hypotheses=init, scene=scene,
+                               deadline=deadline)
         timings["icp"] = (time.perf_counter() - t0) * 1e3
         icp_est = PoseEstimate(
             r.ok, r.T_wc if r.ok else None, reason=r.reason, confidence=r.confidence,
@@ -405,6 +422,8 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
         # no pose fits both the colour's keypoints and the depth: neither is trusted on its own
         est.ok, est.T_wc, est.information = False, None, None
         est.reason = f"colour and depth disagree about the pose (the depth refinement {refined['refine_why']})"
+        if T_depth is not None:
+            est.details["T_depth"] = T_depth      # the depth's own pose at the colour's place
     est.disagreement = refined.get("icp_delta")
     est.details["early_exit"] = int(solved is not None)
     return est

@@ -707,10 +707,21 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     # the best score among the hypotheses that ended elsewhere: a rival close to the winner means
     # the depth alone cannot tell the two poses apart
     rival = max((sc for (sc, _, _), s in zip(finals, same) if not s), default=-1.0)
+    res = _gated(T, ev, conf, agreeing, {"agreeing": agreeing, "hypotheses": len(hyps),
+                                         "rival_margin": float(best - rival), "own_constraint": own})
+    if res.ok and res.details["rival_margin"] < conf.min_rival_margin:
+        res.ok = False
+        res.reason = (f"ambiguous: another depth-only pose fits almost as well (margin "
+                      f"{res.details['rival_margin']:.3f} < {conf.min_rival_margin:.3f})")
+    return res
+
+
+def _gated(T: np.ndarray, ev: dict, conf: IcpConfig, agreeing: int, details: dict) -> IcpResult:
+    """The depth-only gate on ``evaluate``'s evidence ``ev`` of pose T (all but the rival margin,
+    which only a search over hypotheses has): fitness, residual, free space, the constraints."""
     res = IcpResult(False, T, fitness=ev["fitness"], rmse=ev["rmse"], violation=ev["violation"],
                     constraint=ev["constraint"], inliers=ev["inliers"], num_points=ev["points"],
-                    agreeing=agreeing, details={**ev, "agreeing": agreeing, "hypotheses": len(hyps),
-                                                "rival_margin": float(best - rival), "own_constraint": own})
+                    agreeing=agreeing, details={**ev, **details})
     res.confidence = float(max(0.0, min(1.0, (ev["fitness"] - conf.min_fitness) / max(1 - conf.min_fitness, 1e-6)))
                            * max(0.0, 1.0 - ev["violation"] / max(conf.max_violation, 1e-6) / 2))
     if ev["fitness"] < conf.min_fitness:
@@ -724,12 +735,29 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     elif ev["constraint_rot"] < conf.min_constraint_rot:
         res.reason = (f"geometry leaves the rotation unconstrained ({ev['constraint_rot']:.4f} < "
                       f"{conf.min_constraint_rot:.4f})")
-    elif res.details["rival_margin"] < conf.min_rival_margin:
-        res.reason = (f"ambiguous: another depth-only pose fits almost as well (margin "
-                      f"{res.details['rival_margin']:.3f} < {conf.min_rival_margin:.3f})")
     else:
         res.ok = True
     return res
+
+
+def depth_pose_at(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T: np.ndarray,
+                  conf: IcpConfig | None = None, scene: DepthQuery | None = None) -> IcpResult:
+    """The depth-only gate on one pose that already fits the query depth, with no search: the depth
+    refinement of a feature pose whose place the colour's keypoints settled but whose colour and
+    depth disagree (``estimate_pose``). There is no rival margin: the place is not the depth's to
+    choose. The evidence is that of ``localize_depth``'s winner: its finest level's points, the same
+    draw, so that the information (and the pose's covariance) is on the same footing."""
+    conf = conf or IcpConfig()
+    sc = _scene(query_depth, intrinsics, candidates, conf, scene)
+    if query_depth is None or sc.stack is None:
+        return IcpResult(False, None, reason="no depth at the refined pose")
+    rng = np.random.default_rng(conf.seed)
+    src = [_subsample(sc.points(s), conf.max_points, rng) for s in conf.strides][-1]
+    if len(src) < 50:
+        return IcpResult(False, None, reason=f"too little valid query depth ({len(src)} points)")
+    ev = evaluate(src, sc.stack, np.asarray(T, np.float64), conf.inlier_distance, _fs(conf), information=True)
+    return _gated(np.asarray(T, np.float64), ev, conf, 1, {"agreeing": 1, "hypotheses": 1,
+                                                           "source": "the depth refinement"})
 
 
 def _refine(query_depth, intrinsics, candidates, T_init, conf: IcpConfig, levels, step,

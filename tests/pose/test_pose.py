@@ -296,5 +296,38 @@ def test_colour_and_depth_that_no_pose_reconciles_give_no_feature_pose(setup):
     auto = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], PoseConfig())
     t, a = _err(auto.T_wc, q.pose)
     assert auto.ok and auto.method == "icp" and t < 0.05 and a < 5.0
+
+
+def test_a_disagreeing_frame_takes_the_depth_refinement_before_any_search(setup):
+    """Colour and depth disagree at a place the colour's keypoints settled: the depth's own pose
+    there (the refinement) is gated as a depth-only pose, with no search over hypotheses; the
+    search runs where there is no such pose (a refinement refused for moving too far) or where it
+    fails the depth-only gate."""
+    q = setup["query"]
+    warped = _turned_depth(setup, 1.5)
+    strict = PoseConfig(refine_rel=0.0, refine_px=-0.5)            # no mixed pose meets the bound
+    feat = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], replace(strict, method="features"))
+    assert not feat.ok and feat.details["T_depth"] is not None
+    est = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], strict)
+    assert est.ok and est.method == "icp", est.reason
+    assert est.details["source"] == "the depth refinement" and est.details["hypotheses"] == 1
+    np.testing.assert_array_equal(est.T_wc, feat.details["T_depth"])
+    t, a = _err(est.T_wc, q.pose)
+    assert t < 0.05 and a < 5.0
+    assert est.information is not None and np.linalg.eigvalsh(est.information)[0] > 0
+    # "search" (map calibration's setting) runs the depth-only search at once, as before session 12
+    searched = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"],
+                             replace(strict, disagreement_fallback="search"))
+    assert searched.method == "icp" and "source" not in searched.details and searched.details["hypotheses"] > 1
+    with pytest.raises(InputError, match="disagreement_fallback"):
+        estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], replace(strict, disagreement_fallback="x"))
+    # a refinement refused for moving too far leaves no depth pose at the place: the search runs
+    moved = replace(strict, icp=replace(strict.icp, max_refine_shift=1e-5, max_refine_turn=1e-3))
+    est = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], moved)
+    assert est.method == "icp" and "source" not in est.details and est.details["hypotheses"] > 1
+    # ... and so it does where the refinement fails the depth-only gate (here a fitness no pose has)
+    unfit = replace(strict, icp=replace(strict.icp, min_fitness=1.01))
+    est = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], unfit)
+    assert not est.ok and est.details["icp"]["hypotheses"] > 1
     with pytest.raises(InputError, match="disagreement"):
         estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], PoseConfig(disagreement="maybe"))
