@@ -45,6 +45,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ref", required=True, help="the commit to compare the work tree against")
     ap.add_argument("--map", default="/tmp/maps/kh-xfeat-hybrid",
                     help="map folder, or a frame directory whose cached map (reloc-run's) to use")
+    ap.add_argument("--cache-dir", default=None, help="map cache for --map given as a frame directory "
+                    "(default: reloc-run's)")
     ap.add_argument("--queries", default="/tmp/splits/kitchen-hard/query", help="query frame directory")
     ap.add_argument("--limit", type=int, default=100, help="queries, spread over the folder")
     ap.add_argument("--rounds", type=int, default=3)
@@ -57,7 +59,7 @@ def main(argv=None) -> int:
     from rgbd_reloc.runtime.mapping.cache import default_cache_dir, resolve_map
 
     print(f"CPU: {cpu_model()}")
-    args.map = str(resolve_map(args.map, None, None, default_cache_dir()))
+    args.map = str(resolve_map(args.map, None, None, Path(args.cache_dir) if args.cache_dir else default_cache_dir()))
 
     with tempfile.TemporaryDirectory() as tmp:
         ref_loc, ref_frames = load_ref(args.ref, Path(tmp))
