@@ -28,6 +28,14 @@ from ..map.format import (
     to_mm,
 )
 
+# The version of how a map is built and calibrated, raised whenever a change makes a newly built map
+# differ from one built before (a calibration's rule, the features' resolution choice): written into
+# the header, and part of the map cache's key, so that a cached map is rebuilt once rather than kept
+# with an older calibration (mapping/cache.py). 2: the calibrations of session 11 (a map cached
+# before, e.g. session 10's kitchen-hard, took its pose reference as the depth camera's where the
+# current rules take the colour's: BENCHMARKS.md "Session 12").
+BUILD_RULES = 2
+
 
 def select_keyframes(poses: list[np.ndarray], motion_m: float | None, motion_deg: float | None) -> list[int]:
     """Indices kept when a frame must move ``motion_m`` metres or turn ``motion_deg`` degrees from the last kept one."""
@@ -205,6 +213,7 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
             log(f"auto-alpha not calibrated: {e}")
     header = {
         "format": MAP_FORMAT,
+        "build_rules": BUILD_RULES,
         "created_unix": time.time(),
         "keyframes": len(kfs),
         "source": {"path": str(Path(src.root).resolve()), "layout": src.layout, "frames": len(src),

@@ -12,7 +12,7 @@ from ..core.progress import progress
 from ..features.factory import default_features, default_global
 from ..io.frames import open_frames
 from ..map.format import read_header
-from .build import build_map
+from .build import BUILD_RULES, build_map
 
 
 def default_cache_dir() -> Path:
@@ -49,6 +49,15 @@ def _models_tag(features: str, global_desc: str, precision: str = "fp32") -> str
     return h.hexdigest()[:8]
 
 
+def cache_key(frames_root: Path, features: str, global_desc: str, max_features: int, precision: str) -> str:
+    """The cache folder's name of a map of these frames and settings: the frames' fingerprint, the
+    settings, the models' hash and ``BUILD_RULES``, so that a map is rebuilt once after any of them
+    changes."""
+    p = Path(frames_root)
+    return (f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{precision}-"
+            f"{_models_tag(features, global_desc, precision)}-r{BUILD_RULES}")
+
+
 def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_dir: Path,
                 max_features: int = 2000, threads: int | None = None, log=None,
                 precision: str | None = None, bag: dict | None = None) -> Path:
@@ -60,6 +69,14 @@ def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_di
     log = emitter(log, "mapping")
     p = Path(map_arg)
     if (p / "header.json").is_file():
+        try:
+            rules = read_header(p).get("build_rules", 1)
+        except MapError:
+            return p                    # load_map says what is wrong with it
+        if not isinstance(rules, int) or rules < BUILD_RULES:
+            log(f"warning: {p} was built by an older rgbd-reloc (build rules {rules} < {BUILD_RULES}): its "
+                "calibration may differ from what this version would choose; rebuild it with reloc-map build "
+                "(reloc-map calibrate redoes its pose calibrations only)")
         return p
     if not p.is_dir():
         raise FileNotFoundError(f"{p}: no such map folder or frame directory")
@@ -71,10 +88,7 @@ def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_di
     precision = precision or "fp32"
     if precision not in PRECISIONS:
         raise InputError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
-    # "side": maps built since the local features' resolution is chosen per map (build_map max_side
-    # "auto"); a map cached before is rebuilt once rather than kept at the frames' size
-    key = (f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{precision}-"
-           f"{_models_tag(features, global_desc, precision)}-side")
+    key = cache_key(p, features, global_desc, max_features, precision)
     out = Path(cache_dir) / key
     if (out / "header.json").is_file():
         try:

@@ -1,0 +1,53 @@
+"""The map cache: a map built by other build rules is rebuilt, not reused; a map folder built by
+older rules is used with a warning that says how to rebuild it."""
+from __future__ import annotations
+
+import json
+import shutil
+
+from rgbd_reloc.runtime.io.frames import FrameWriter, open_frames
+from rgbd_reloc.runtime.map.format import load_map
+from rgbd_reloc.runtime.mapping import cache as map_cache
+from rgbd_reloc.runtime.mapping.build import BUILD_RULES
+from rgbd_reloc.runtime.mapping.cache import resolve_map
+
+
+def _frames(kitchen_dir, out):
+    src = open_frames(kitchen_dir)
+    w = FrameWriter(out, src.intrinsics)
+    for i in (0, 10, 20, 30):
+        f = src[i]
+        w.add(f.color(), f.depth(), f.timestamp, f.pose)
+    return out
+
+
+def test_a_map_of_other_build_rules_is_rebuilt_once(kitchen_dir, tmp_path, monkeypatch):
+    frames = _frames(kitchen_dir, tmp_path / "frames")
+    cache = tmp_path / "cache"
+    logs = []
+    first = resolve_map(frames, "xfeat", "thumbnail", cache, max_features=300, log=logs.append)
+    assert first.name.endswith(f"-r{BUILD_RULES}") and load_map(first).header["build_rules"] == BUILD_RULES
+    assert resolve_map(frames, "xfeat", "thumbnail", cache, max_features=300, log=logs.append) == first
+    assert sum("map: building" in m for m in logs) == 1
+    # the next rules version: the cached map is not taken, a new one is built beside it
+    monkeypatch.setattr(map_cache, "BUILD_RULES", BUILD_RULES + 1)
+    newer = resolve_map(frames, "xfeat", "thumbnail", cache, max_features=300, log=logs.append)
+    assert newer != first and newer.name.endswith(f"-r{BUILD_RULES + 1}")
+    assert sum("map: building" in m for m in logs) == 2 and len(list(cache.iterdir())) == 2
+
+
+def test_a_map_folder_of_older_rules_is_used_with_a_warning(kitchen_dir, tmp_path):
+    frames = _frames(kitchen_dir, tmp_path / "frames")
+    built = resolve_map(frames, "xfeat", "thumbnail", tmp_path / "cache", max_features=300, log=lambda m: None)
+    logs = []
+    assert resolve_map(built, None, None, tmp_path / "cache", log=logs.append) == built
+    assert not any("older rgbd-reloc" in m for m in logs)
+    old = tmp_path / "old-map"
+    shutil.copytree(built, old)
+    header = json.loads((old / "header.json").read_text())
+    del header["build_rules"]                      # as every map built before the field existed
+    (old / "header.json").write_text(json.dumps(header))
+    assert resolve_map(old, None, None, tmp_path / "cache", log=logs.append) == old
+    warned = [m for m in logs if "older rgbd-reloc" in m]
+    assert len(warned) == 1 and f"build rules 1 < {BUILD_RULES}" in warned[0] and "reloc-map build" in warned[0]
+    assert load_map(old).header.get("build_rules") is None          # still a map that loads
