@@ -44,7 +44,7 @@ from .core.log import get_logger
 from .features.base import GlobalDescriptor, LocalExtractor
 from .features.factory import make_global_descriptors, map_local_extractor
 from .inference.onnx_model import resolve_engine
-from .map.format import RelocMap, check_compatible, load_map
+from .map.format import BUILD_RULES, RelocMap, check_compatible, load_map
 from .pose.config import PoseConfig, scale_factor, scaled
 from .pose.covariance import calibrated, covariance_calibration, in_body, pose_kind, raw_covariance
 from .pose.estimate import estimate_pose
@@ -235,6 +235,11 @@ class Localizer:
         config = localizer_config(config, **changes)
         rmap = load_map(map_path)
         h = rmap.header
+        rules = h.get("build_rules", 1)
+        if not isinstance(rules, int) or rules < BUILD_RULES:
+            _log.warning("%s was built by an older rgbd-reloc (build rules %s < %d): its calibration may differ "
+                         "from what this version would choose; rebuild it with reloc-map build (reloc-map "
+                         "calibrate redoes its pose calibrations only)", map_path, rules, BUILD_RULES)
         precision = config.precision or rmap.precision
         engine = resolve_engine(config.engine)
         backend = h["features"]["backend"]

@@ -48,6 +48,12 @@ from ..core.jsonfile import read_json
 from ..features.base import Features
 
 MAP_FORMAT = "rgbd-reloc-map/1"
+# The version of how a map is built and calibrated, raised whenever a change makes a newly built map
+# differ from one built before (a calibration's rule, the features' resolution choice): written into
+# the header as ``build_rules`` and part of the map cache's key (mapping/cache.py), so that a cached
+# map is rebuilt once rather than kept with an older calibration; the Localizer warns of a map of
+# older rules. 2: the calibrations of session 11 (BENCHMARKS.md "Session 12").
+BUILD_RULES = 2
 
 
 SMALL_W, SMALL_H = 160, 120

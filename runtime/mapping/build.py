@@ -18,6 +18,7 @@ from ..core.geometry import (
 )
 from ..core.log import emitter
 from ..map.format import (
+    BUILD_RULES,
     MAP_FORMAT,
     SMALL_H,
     SMALL_W,
@@ -27,14 +28,6 @@ from ..map.format import (
     small_depth,
     to_mm,
 )
-
-# The version of how a map is built and calibrated, raised whenever a change makes a newly built map
-# differ from one built before (a calibration's rule, the features' resolution choice): written into
-# the header, and part of the map cache's key, so that a cached map is rebuilt once rather than kept
-# with an older calibration (mapping/cache.py). 2: the calibrations of session 11 (a map cached
-# before, e.g. session 10's kitchen-hard, took its pose reference as the depth camera's where the
-# current rules take the colour's: BENCHMARKS.md "Session 12").
-BUILD_RULES = 2
 
 
 def select_keyframes(poses: list[np.ndarray], motion_m: float | None, motion_deg: float | None) -> list[int]:

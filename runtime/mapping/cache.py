@@ -11,8 +11,8 @@ from ..core.paths import cache_root
 from ..core.progress import progress
 from ..features.factory import default_features, default_global
 from ..io.frames import open_frames
-from ..map.format import read_header
-from .build import BUILD_RULES, build_map
+from ..map.format import BUILD_RULES, read_header
+from .build import build_map
 
 
 def default_cache_dir() -> Path:
@@ -69,14 +69,6 @@ def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_di
     log = emitter(log, "mapping")
     p = Path(map_arg)
     if (p / "header.json").is_file():
-        try:
-            rules = read_header(p).get("build_rules", 1)
-        except MapError:
-            return p                    # load_map says what is wrong with it
-        if not isinstance(rules, int) or rules < BUILD_RULES:
-            log(f"warning: {p} was built by an older rgbd-reloc (build rules {rules} < {BUILD_RULES}): its "
-                "calibration may differ from what this version would choose; rebuild it with reloc-map build "
-                "(reloc-map calibrate redoes its pose calibrations only)")
         return p
     if not p.is_dir():
         raise FileNotFoundError(f"{p}: no such map folder or frame directory")

@@ -652,6 +652,11 @@ def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.G
     return [T for _, T in scored[: conf.search_keep]]
 
 
+def _levels(sc: DepthQuery, conf: IcpConfig, rng: np.random.Generator) -> list:
+    """The query's points per level of ``localize_depth`` (at most ``max_points`` each, seeded)."""
+    return [_subsample(sc.points(s), conf.max_points, rng) for s in conf.strides]
+
+
 def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, conf: IcpConfig | None = None,
                    extra_hypotheses=None, scene: DepthQuery | None = None, deadline: Deadline = NO_DEADLINE) -> IcpResult:
     """Depth-only pose of the query against the candidates' depth (module doc); gated. ``scene``:
@@ -666,7 +671,7 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
         return IcpResult(False, None, reason="no valid query depth")
     targets = sc.stack
     rng = np.random.default_rng(conf.seed)
-    levels = [_subsample(sc.points(s), conf.max_points, rng) for s in conf.strides]
+    levels = _levels(sc, conf, rng)
     if len(levels[-1]) < 50:
         return IcpResult(False, None, reason=f"too little valid query depth ({len(levels[-1])} points)")
     own = sc.own_constraint
@@ -751,8 +756,7 @@ def depth_pose_at(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, T
     sc = _scene(query_depth, intrinsics, candidates, conf, scene)
     if query_depth is None or sc.stack is None:
         return IcpResult(False, None, reason="no depth at the refined pose")
-    rng = np.random.default_rng(conf.seed)
-    src = [_subsample(sc.points(s), conf.max_points, rng) for s in conf.strides][-1]
+    src = _levels(sc, conf, np.random.default_rng(conf.seed))[-1]
     if len(src) < 50:
         return IcpResult(False, None, reason=f"too little valid query depth ({len(src)} points)")
     ev = evaluate(src, sc.stack, np.asarray(T, np.float64), conf.inlier_distance, _fs(conf), information=True)

@@ -1,14 +1,15 @@
-"""The map cache: a map built by other build rules is rebuilt, not reused; a map folder built by
-older rules is used with a warning that says how to rebuild it."""
+"""The map cache: a map built by other build rules is rebuilt, not reused; a map of older rules is
+used with the Localizer's warning that says how to rebuild it."""
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 
 from rgbd_reloc.runtime.io.frames import FrameWriter, open_frames
-from rgbd_reloc.runtime.map.format import load_map
+from rgbd_reloc.runtime.localizer import Localizer
+from rgbd_reloc.runtime.map.format import BUILD_RULES, load_map
 from rgbd_reloc.runtime.mapping import cache as map_cache
-from rgbd_reloc.runtime.mapping.build import BUILD_RULES
 from rgbd_reloc.runtime.mapping.cache import resolve_map
 
 
@@ -36,18 +37,22 @@ def test_a_map_of_other_build_rules_is_rebuilt_once(kitchen_dir, tmp_path, monke
     assert sum("map: building" in m for m in logs) == 2 and len(list(cache.iterdir())) == 2
 
 
-def test_a_map_folder_of_older_rules_is_used_with_a_warning(kitchen_dir, tmp_path):
+def test_a_map_of_older_rules_is_used_with_a_warning(kitchen_dir, tmp_path, caplog):
     frames = _frames(kitchen_dir, tmp_path / "frames")
     built = resolve_map(frames, "xfeat", "thumbnail", tmp_path / "cache", max_features=300, log=lambda m: None)
-    logs = []
-    assert resolve_map(built, None, None, tmp_path / "cache", log=logs.append) == built
-    assert not any("older rgbd-reloc" in m for m in logs)
+    with caplog.at_level(logging.WARNING):
+        Localizer.from_map(built).close()
+    assert not any("older rgbd-reloc" in r.getMessage() for r in caplog.records)
     old = tmp_path / "old-map"
     shutil.copytree(built, old)
     header = json.loads((old / "header.json").read_text())
     del header["build_rules"]                      # as every map built before the field existed
     (old / "header.json").write_text(json.dumps(header))
-    assert resolve_map(old, None, None, tmp_path / "cache", log=logs.append) == old
-    warned = [m for m in logs if "older rgbd-reloc" in m]
+    assert resolve_map(old, None, None, tmp_path / "cache", log=lambda m: None) == old     # used as it is
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        loc = Localizer.from_map(old)
+    warned = [r.getMessage() for r in caplog.records if "older rgbd-reloc" in r.getMessage()]
     assert len(warned) == 1 and f"build rules 1 < {BUILD_RULES}" in warned[0] and "reloc-map build" in warned[0]
-    assert load_map(old).header.get("build_rules") is None          # still a map that loads
+    assert loc.map.header.get("build_rules") is None                  # still a map that localizes
+    loc.close()
