@@ -120,6 +120,13 @@ def _six_digits(cov) -> list[float]:
 MAX_MEDIAN_DEPTH_M = 100.0
 
 
+# Keyframes turned more than this from a pose see other surfaces than a camera there
+# (``Localizer.views_near``): the largest turn at which a 60-degree field of view still overlaps by half.
+NEAR_TURN_DEG = 30.0
+# ... and this many of them judge a depth-only pose against its rival (``icp._rejudged``)
+NEAR_VIEWS = 5
+
+
 # A query colour image whose structure (``retrieval.alpha.query_stats``: the grey levels' standard
 # deviation over 16x16-pixel cells) is below this many grey levels is blank: nothing in it can be
 # matched, and the depth-only pose is tried straight away. A quarter of the 8-bit quantum; the
@@ -194,6 +201,7 @@ class Localizer:
         self.index = FusedIndex(np.asarray(rmap.global_rgb), np.asarray(rmap.global_depth), backend=config.search)
         self.view_cache = max(int(config.view_cache), self.topk)
         self._views: OrderedDict[int, KeyframeView] = OrderedDict()
+        self._near = None               # the keyframes' centres, rotations and median depth (views_near)
         self._lock = threading.Lock()
         self.parallel = (usable_cores() >= 2) if config.parallel is None else bool(config.parallel)
         self._worker: ThreadPoolExecutor | None = None
@@ -204,6 +212,23 @@ class Localizer:
         if self.parallel:
             from threadpoolctl import ThreadpoolController
             self._blas = ThreadpoolController()
+
+    def views_near(self, T_wc: np.ndarray, n: int | None = None) -> list[KeyframeView]:
+        """The views of the ``n`` (default: ``topk``) keyframes that best see what a camera at ``T_wc``
+        sees: the nearest in position over the map's median depth plus rotation in radians, turned
+        less than ``NEAR_TURN_DEG`` from it (scale-free: a median depth of offset weighs as much as a
+        radian of turn)."""
+        if self._near is None:
+            T = np.asarray(self.map.T_wc, np.float64)
+            self._near = (T[:, :3, 3].copy(), T[:, :3, :3].copy(), float(self.map.median_depth() or 1.0))
+        C, R, med = self._near
+        T_wc = np.asarray(T_wc, np.float64)
+        cos = (np.einsum("kij,ij->k", R, T_wc[:3, :3]) - 1.0) / 2.0      # trace(R_k^T R) = 1 + 2 cos
+        ang = np.arccos(np.clip(cos, -1.0, 1.0))
+        score = np.linalg.norm(C - T_wc[:3, 3], axis=1) / med + ang
+        score[ang > np.radians(NEAR_TURN_DEG)] = np.inf
+        order = np.argsort(score, kind="stable")[: n or self.topk]
+        return [self.view(int(k)) for k in order if np.isfinite(score[k])]
 
     def view(self, k: int) -> KeyframeView:
         """Keyframe k's ``KeyframeView``, read from the map on first use and kept in the LRU cache
@@ -455,7 +480,8 @@ class Localizer:
             tm["local_features_wait"] = (time.perf_counter() - t) * 1e3
         deadline.check("the pose stage")
         t = time.perf_counter()
-        est = estimate_pose(feats, depth, intr, views, conf, scene=scene, executor=self._worker, deadline=deadline)
+        est = estimate_pose(feats, depth, intr, views, conf, scene=scene, executor=self._worker, deadline=deadline,
+                            neighbours=lambda T: self.views_near(T, NEAR_VIEWS))
         tm["pose"] = (time.perf_counter() - t) * 1e3
         if feats is None:
             # a colour image with no structure (a covered or blind camera, the lights off): nothing was
@@ -498,7 +524,8 @@ def _decision(est, conf: PoseConfig) -> dict:
         d["depth_check"] = {"fitness": float(det["depth_fitness"]), "violation": float(det["depth_violation"])}
     if est.method == "icp":
         d["depth_only"] = {k: det[k] for k in ("fitness", "rmse", "violation", "constraint", "constraint_rot",
-                                                "agreeing", "rival_margin", "own_constraint", "source")
+                                                "agreeing", "rival_margin", "rival_margin_near", "rival_keyframes",
+                                                "own_constraint", "source")
                            if det.get(k) is not None}
     if det.get("icp_refined") and det.get("T_unrefined") is not None:
         d["pose_unrefined"] = np.asarray(det["T_unrefined"])

@@ -251,3 +251,23 @@ def test_localize_frame_gives_localize_s_answers_and_times_the_decode(kitchen, t
             assert loc.localize_frame(q).ok                  # and the next frame is fine
         finally:
             loc.close()
+
+
+def test_the_keyframes_that_see_a_pose(kitchen, localizer):
+    """``Localizer.views_near``: for a keyframe's own pose, that keyframe first and then others
+    within the turn that still shares the view; for the same pose turned half round, only keyframes
+    that look that way (the keyframe itself is not among them)."""
+    from rgbd_reloc.runtime.core.geometry import se3 as _se3
+    from rgbd_reloc.runtime.localizer import NEAR_TURN_DEG
+    m = localizer.map
+    k = len(m) // 2
+    T = np.asarray(m.T_wc[k])
+    views = localizer.views_near(T)
+    assert views[0].name == str(m.names[k]) and 2 <= len(views) <= localizer.topk
+    assert all(rotation_error_deg(v.T_wc, T) <= NEAR_TURN_DEG for v in views)
+    d = [translation_error(v.T_wc, T) for v in views]
+    assert d[0] == 0.0 and max(d) < 0.5 * m.median_depth()
+    turned = T @ _se3(np.diag([-1.0, 1.0, -1.0]), [0.0, 0.0, 0.0])
+    back = localizer.views_near(turned)
+    assert str(m.names[k]) not in {v.name for v in back}
+    assert all(rotation_error_deg(v.T_wc, turned) <= NEAR_TURN_DEG for v in back)

@@ -194,14 +194,16 @@ def _refine_pnp(T_wc, Xw, uv, intr: Intrinsics):
 
 def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, intrinsics: Intrinsics,
                   candidates, conf: PoseConfig | None = None, scene: DepthQuery | None = None,
-                  executor=None, deadline: Deadline = NO_DEADLINE) -> PoseEstimate:
+                  executor=None, deadline: Deadline = NO_DEADLINE, neighbours=None) -> PoseEstimate:
     """The query camera's pose T_wc from its features/depth and the retrieved keyframes (see module doc).
 
     ``scene``: the query depth against these candidates already prepared (``icp.DepthQuery``, e.g.
     built while the features were extracted); it changes no result. ``executor``: a
     ``concurrent.futures`` executor whose free worker takes half of each descriptor matching.
     ``deadline`` (``core.budget``) is asked before the refinement, the depth check and the
-    depth-only fallback start; once it is spent it raises ``BudgetExceeded``."""
+    depth-only fallback start; once it is spent it raises ``BudgetExceeded``. ``neighbours(T)``: the
+    map's keyframe views that see a camera at T, for the depth-only fallback's rival
+    (``icp.localize_depth``); None: the candidates alone judge it."""
     conf = conf or PoseConfig()
     if conf.method not in ("auto", "features", "icp"):
         raise InputError(f"PoseConfig.method must be auto, features or icp, got {conf.method!r}")
@@ -251,7 +253,7 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
         r = depth_pose_at(query_depth, intrinsics, cands, T_dep, conf.icp, scene=scene) if T_dep is not None else None
         if r is None or not r.ok:
             r = localize_depth(query_depth, intrinsics, cands, conf.icp, extra_hypotheses=init, scene=scene,
-                               deadline=deadline)
+                               deadline=deadline, neighbours=neighbours)
         timings["icp"] = (time.perf_counter() - t0) * 1e3
         icp_est = PoseEstimate(
             r.ok, r.T_wc if r.ok else None, reason=r.reason, confidence=r.confidence,

@@ -15,6 +15,7 @@ in ``KeyframeView.cache``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 
@@ -59,6 +60,9 @@ class IcpConfig:
     # a hypothesis that converged elsewhere scoring within this of the winner (fitness minus
     # violation) makes the depth-only pose ambiguous
     min_rival_margin: float = 0.05
+    # keep the best hypothesis at another place than the leader through the coarse rounds, as a
+    # rival to the pose they settle on (``_keep``)
+    second_opinion: bool = True
     min_feature_inliers_as_seed: int = 6 # a rejected feature pose with this many inliers is also tried
     refine_levels: int = 2               # refine_pose runs the last this many levels
     max_refine_shift: float = 0.15       # metres: a refinement that moves the pose further is refused
@@ -630,6 +634,20 @@ def _fit_scores(src: np.ndarray, st: _Stack, Ts, thr: float, free_space: tuple) 
     return out
 
 
+def _union_scores(src: np.ndarray, stacks, Ts, thr: float, free_space: tuple) -> list:
+    """``_fit_scores`` against the keyframes of several stacks at once (their union), without
+    stacking them into one: a point is on a surface, seen or in free space when it is so in any."""
+    on = seen = bad = None
+    for st in stacks:
+        o, v, b = _surface_tests(src, st, Ts, thr, free_space)
+        on, seen, bad = (o, v, b) if on is None else (on | o, seen | v, bad | b)
+    out = []
+    for o, v, b in zip(on, seen, bad):
+        n_vis = int(v.sum())
+        out.append(float(o.mean()) - (float((b & ~o).sum() / n_vis) if n_vis else 1.0))
+    return out
+
+
 def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.Generator) -> list:
     """Translated copies of the first candidates' poses (a 3x3x3 grid of ``search_step`` in each
     candidate's camera frame), the ``search_keep`` best by ``_quick_scores``."""
@@ -652,17 +670,49 @@ def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.G
     return [T for _, T in scored[: conf.search_keep]]
 
 
+def _apart_at_coarse(src: np.ndarray, conf: IcpConfig):
+    """``f(A, B)``: whether two poses are at different places for the coarse level, i.e. would
+    associate the query's points ``src`` with other surfaces: centres more than the coarse
+    association distance apart, or rotations that move a point at the points' median range by more
+    than it. None when ``conf.second_opinion`` is off."""
+    if not conf.second_opinion:
+        return None
+    thr = float(conf.thresholds[0])
+    rng_m = float(np.median(np.linalg.norm(src, axis=1))) if len(src) else 0.0
+    deg = math.degrees(thr / rng_m) if rng_m > thr else 180.0
+    return lambda A, B: not _same_pose(A, B, thr, deg)
+
+
+def _keep(scored: list, n: int, apart, replace_last: bool = False) -> list:
+    """The ``n`` best of ``scored`` (sorted, best first), and the best one at another place than the
+    leader (``apart``) when none of those is: the depth-only search keeps a second opinion to the end,
+    so that a pose it settles on is tested against the best alternative it saw (the rival margin),
+    and a hypothesis seeded at the right place that scores lower at the coarse level can still win.
+    ``replace_last``: the second opinion takes the place of the n-th best (a coarse round's cost
+    stays that of n hypotheses) instead of joining them."""
+    kept = scored[:n]
+    if apart is None or not kept or any(apart(kept[0][1], T) for _, T in kept[1:]):
+        return kept
+    other = next((x for x in scored[n:] if apart(kept[0][1], x[1])), None)
+    if other is None:
+        return kept
+    return kept[:-1] + [other] if replace_last and n > 1 else kept + [other]
+
+
 def _levels(sc: DepthQuery, conf: IcpConfig, rng: np.random.Generator) -> list:
     """The query's points per level of ``localize_depth`` (at most ``max_points`` each, seeded)."""
     return [_subsample(sc.points(s), conf.max_points, rng) for s in conf.strides]
 
 
 def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, conf: IcpConfig | None = None,
-                   extra_hypotheses=None, scene: DepthQuery | None = None, deadline: Deadline = NO_DEADLINE) -> IcpResult:
+                   extra_hypotheses=None, scene: DepthQuery | None = None, deadline: Deadline = NO_DEADLINE,
+                   neighbours=None) -> IcpResult:
     """Depth-only pose of the query against the candidates' depth (module doc); gated. ``scene``:
     the same query and candidates already prepared (``DepthQuery``). ``deadline`` is asked before
     the grid, each coarse round and the fine levels (``core.budget``: it raises ``BudgetExceeded``
-    once the frame's budget is spent)."""
+    once the frame's budget is spent). ``neighbours(T)``: the map's keyframe views that see a camera
+    at T; with it, a pose that passes the gate and has a rival that ended elsewhere is judged
+    against the rival once more, on the keyframes of both places (``_rejudged``)."""
     conf = conf or IcpConfig()
     sc = _scene(query_depth, intrinsics, candidates, conf, scene)
     if sc.stack is None:
@@ -687,9 +737,10 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     scored = [(0.0, np.asarray(h, np.float64)) for h in hyps]
     rounds = max(int(conf.coarse_rounds), 1)
     per_round = np.diff(np.linspace(0, conf.iterations[0], rounds + 1).round().astype(int))
+    apart = _apart_at_coarse(levels[0], conf)
     for r, its in enumerate(per_round):
         if r:
-            scored = scored[: max(conf.keep_after_coarse, (len(scored) + 1) // 2)]
+            scored = _keep(scored, max(conf.keep_after_coarse, (len(scored) + 1) // 2), apart, replace_last=True)
         # the round's hypotheses stepped together (``align_many``: each as it would go alone)
         deadline.check("a depth-only hypothesis")
         Ts = align_many(levels[0], targets, [h for _, h in scored], conf.thresholds[0], int(its), conf.huber,
@@ -697,10 +748,20 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
         out = list(zip(_fit_scores(levels[0], targets, Ts, conf.thresholds[-1] * 2, _fs(conf)), Ts))
         scored = sorted(out, key=lambda x: -x[0])
     deadline.check("a depth-only refinement")
-    Ts = [T for _, T in scored[: max(conf.keep_after_coarse, 1)]]
-    for lvl in range(1, len(levels)):
-        Ts = align_many(levels[lvl], targets, Ts, conf.thresholds[lvl], conf.iterations[lvl], conf.huber,
-                        conf.noise_weights, conf.tolerance)
+    n_fin = max(conf.keep_after_coarse, 1)
+    kept = _keep(scored, n_fin, apart)
+    # the second opinion (beyond the best few, at another place) stays at its coarse pose: a rival
+    # is told apart by the place it fits, which the fine levels do not change; it is aligned further
+    # only if it becomes the pose (``_rejudged``)
+    second = kept[n_fin][1] if len(kept) > n_fin else None
+
+    def fine(starts):
+        for lvl in range(1, len(levels)):
+            starts = align_many(levels[lvl], targets, starts, conf.thresholds[lvl], conf.iterations[lvl],
+                                conf.huber, conf.noise_weights, conf.tolerance)
+        return starts
+
+    Ts = fine([T for _, T in kept[:n_fin]])
     finals = []
     for T in Ts:
         ev = evaluate(levels[-1], targets, T, conf.inlier_distance, _fs(conf), information=True)
@@ -711,13 +772,68 @@ def localize_depth(query_depth: np.ndarray, intrinsics: Intrinsics, candidates, 
     agreeing = sum(same)
     # the best score among the hypotheses that ended elsewhere: a rival close to the winner means
     # the depth alone cannot tell the two poses apart
-    rival = max((sc for (sc, _, _), s in zip(finals, same) if not s), default=-1.0)
+    rivals = [(sc, T2) for (sc, T2, _), s in zip(finals, same) if not s]
+    rival = max((sc for sc, _ in rivals), default=-1.0)
     res = _gated(T, ev, conf, agreeing, {"agreeing": agreeing, "hypotheses": len(hyps),
                                          "rival_margin": float(best - rival), "own_constraint": own})
+    if res.ok and second is not None and not _same_pose(T, second, conf.inlier_distance):
+        s2 = _fit_scores(levels[-1], targets, [second], conf.inlier_distance, _fs(conf))[0]
+        rivals.append((s2, second))
+        res.details["rival_margin"] = float(best - max(rival, s2))
     if res.ok and res.details["rival_margin"] < conf.min_rival_margin:
         res.ok = False
         res.reason = (f"ambiguous: another depth-only pose fits almost as well (margin "
                       f"{res.details['rival_margin']:.3f} < {conf.min_rival_margin:.3f})")
+    s_r, T_r = max(rivals, key=lambda x: x[0]) if rivals else (-1.0, None)
+    # a rival is judged again only where it fits the depth as well as a reported pose must, on the
+    # candidates that include the keyframe it was seeded from (``min_fitness`` on its score)
+    if res.ok and neighbours is not None and s_r >= conf.min_fitness:
+        deadline.check("the depth-only rival's keyframes")
+        res = _rejudged(res, levels[-1], sc, T_r, neighbours, conf,
+                        finish=(lambda T2: fine([T2])[0]) if T_r is second else None)
+    return res
+
+
+def _rejudged(res: IcpResult, src: np.ndarray, sc: DepthQuery, T_rival: np.ndarray, neighbours,
+              conf: IcpConfig, finish=None) -> IcpResult:
+    """The depth-only winner ``res`` and its best rival judged once more, against one set of
+    keyframes: the candidates and the map's keyframes that see each of the two poses
+    (``neighbours(T)``). Retrieval chose the candidates for the query's look, so they may cover one
+    of two places that fit the depth better than the other (a room with two alike walls): judged on
+    the candidates alone, the better-covered place wins. Within ``min_rival_margin`` of each other
+    the pose is ambiguous and refused; a rival clearly better is the pose, when it passes the gate
+    on these keyframes (``rival_margin_near`` is then its margin over the former winner)."""
+    T = res.T_wc
+    seen = {v.name for v in sc.candidates if _has_depth(v)}
+    extra = []
+    for v in list(neighbours(T)) + list(neighbours(T_rival)):
+        if v.name not in seen and _has_depth(v):
+            seen.add(v.name)
+            extra.append(v)
+    stacks = [sc.stack] + ([_Stack([_target(v) for v in extra])] if extra else [])
+    a, b = _union_scores(src, stacks, [T, T_rival], conf.inlier_distance, _fs(conf))
+    margin = float(a - b)
+    near = {"rival_margin_near": abs(margin), "rival_keyframes": len(seen)}
+    if margin <= -conf.min_rival_margin:
+        if finish is not None:          # the fine levels, which a second opinion went without
+            T_rival = finish(T_rival)
+        st = _Stack(sc.stack.targets + stacks[-1].targets) if extra else sc.stack
+        ev = evaluate(src, st, T_rival, conf.inlier_distance, _fs(conf), information=True)
+        other = _gated(T_rival, ev, conf, 1, {**{k: res.details[k] for k in ("hypotheses", "own_constraint")}, **near,
+                                             "agreeing": 1, "rival_margin": res.details["rival_margin"],
+                                             "source": "the search's rival, better on the keyframes of both places"})
+        if other.ok:
+            return other
+        res.ok = False
+        res.reason = (f"ambiguous: the search's rival fits better on the keyframes that see each pose (margin "
+                      f"{-margin:.3f}) but fails the gate there: {other.reason}")
+        res.details.update(near)
+        return res
+    res.details.update(near)
+    if margin < conf.min_rival_margin:
+        res.ok = False
+        res.reason = (f"ambiguous: another depth-only pose fits as well, each judged by the map's keyframes "
+                      f"that see it (margin {margin:.3f} < {conf.min_rival_margin:.3f})")
     return res
 
 

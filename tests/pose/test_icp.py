@@ -25,6 +25,7 @@ from rgbd_reloc.runtime.pose.icp import (
     _quick_scores,
     _Stack,
     _target,
+    _union_scores,
     align,
     align_many,
     downsample_depth,
@@ -173,6 +174,9 @@ def test_hypotheses_stepped_together_end_as_each_alone(scene):
     assert max(scores) > 0.7 and min(scores) < 0.5
     quick = _quick_scores(src, st, together, conf.inlier_distance, fs)
     assert [np.argsort(quick)[-1]] == [np.argsort(scores)[-1]]
+    # the same scores against the near and the far keyframes as two stacks (their union)
+    parts = [_Stack([_target(v) for v in scene[k]]) for k in ("near", "far")]
+    assert _union_scores(src, parts, together, conf.inlier_distance, fs) == scores
 
 
 def test_a_query_of_one_plane_is_refused_before_any_alignment(scene):
@@ -197,3 +201,54 @@ def test_a_query_of_one_plane_is_refused_before_any_alignment(scene):
     r = localize_depth(scene["depth"], q.intrinsics, scene["near"],
                        replace(conf, min_constraint=1.01 * own_kitchen / OWN_CONSTRAINT_SHARE))
     assert not r.ok and "own surfaces" in r.reason
+
+
+def _alike_places(kitchen, scene, copied):
+    """The kitchen around the query, and a copy of the keyframes numbered ``copied`` at another
+    place (turned half round and moved 6 m): two places whose surfaces are alike, as two facing walls
+    of one room can be. Returns (M, originals, copies, neighbours): ``neighbours(T)`` gives the
+    five keyframes of both places nearest a camera at T, as ``Localizer.views_near`` does."""
+    M = se3(rotvec_to_R(np.radians([0.0, 180.0, 0.0])), [6.0, 0.0, 0.0])
+    originals = [_view(kitchen[i]) for i in (418, 424, 436, 442)]
+    copies = [replace(originals[i], name=f"copy-{originals[i].name}", T_wc=M @ originals[i].T_wc, cache={})
+              for i in copied]
+    pool = originals + copies
+
+    def neighbours(T, n=5):
+        d = [translation_error(v.T_wc, T) + np.radians(rotation_error_deg(v.T_wc, T)) for v in pool]
+        return [pool[i] for i in np.argsort(d)[:n] if rotation_error_deg(pool[i].T_wc, T) < 30]
+
+    return M, originals, copies, neighbours
+
+
+def test_a_rival_place_is_judged_by_the_keyframes_that_see_it(kitchen, scene):
+    """Two places alike in depth, and candidates that cover one of them better than the other (as
+    retrieval may pick them for the query's look): judged on the candidates alone, the better
+    covered place wins, wrongly. With the map's keyframes at both places (``neighbours``) the
+    search's second opinion is judged again: where the two places are covered alike, the pose is
+    ambiguous and refused; where the right one is the better covered by the map, it is the pose."""
+    q = scene["q"]
+    conf = IcpConfig()
+    # both places in the map alike: refused as ambiguous
+    M, originals, copies, neighbours = _alike_places(kitchen, scene, copied=range(4))
+    cands = copies + originals[:1]
+    alone = localize_depth(scene["depth"], q.intrinsics, cands, conf)
+    assert alone.ok and translation_error(alone.T_wc, M @ q.pose) < 0.03            # the copy: wrong
+    r = localize_depth(scene["depth"], q.intrinsics, cands, conf, neighbours=neighbours)
+    assert not r.ok and "ambiguous" in r.reason, r.reason
+    assert abs(r.details["rival_margin_near"]) < conf.min_rival_margin and r.details["rival_keyframes"] == 8
+    # the copy place has two keyframes in the map, the query's own four: the right place wins
+    M, originals, copies, neighbours = _alike_places(kitchen, scene, copied=range(2))
+    cands = copies + originals[:1]
+    alone = localize_depth(scene["depth"], q.intrinsics, cands, conf)
+    assert alone.ok and translation_error(alone.T_wc, M @ q.pose) < 0.03
+    r = localize_depth(scene["depth"], q.intrinsics, cands, conf, neighbours=neighbours)
+    assert r.ok, r.reason
+    assert translation_error(r.T_wc, q.pose) < 0.03 and rotation_error_deg(r.T_wc, q.pose) < 2.0
+    assert "rival" in r.details["source"] and r.details["rival_margin_near"] >= conf.min_rival_margin
+    # the second opinion off: no hypothesis at the other place reaches the end (no rival: the margin
+    # is the winner's score over -1), nothing is judged again, and the wrong place is reported
+    assert alone.details["rival_margin"] < 1.0
+    r = localize_depth(scene["depth"], q.intrinsics, cands, replace(conf, second_opinion=False), neighbours=neighbours)
+    assert r.details["rival_margin"] > 1.0 and "rival_margin_near" not in r.details
+    assert r.ok and translation_error(r.T_wc, M @ q.pose) < 0.03
