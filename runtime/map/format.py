@@ -52,8 +52,10 @@ MAP_FORMAT = "rgbd-reloc-map/1"
 # differ from one built before (a calibration's rule, the features' resolution choice): written into
 # the header as ``build_rules`` and part of the map cache's key (mapping/cache.py), so that a cached
 # map is rebuilt once rather than kept with an older calibration; the Localizer warns of a map of
-# older rules. 2: the calibrations of session 11 (BENCHMARKS.md "Session 12").
-BUILD_RULES = 2
+# older rules. 2: the calibrations of session 11 (BENCHMARKS.md "Session 12"); 3: the depth-only
+# search's second opinion, which the gate's calibration meets in its held-out attempts (one suite
+# map's icp gate changed, BENCHMARKS.md "Session 13").
+BUILD_RULES = 3
 
 
 SMALL_W, SMALL_H = 160, 120
