@@ -213,8 +213,8 @@ class Localizer:
             from threadpoolctl import ThreadpoolController
             self._blas = ThreadpoolController()
 
-    def views_near(self, T_wc: np.ndarray, n: int | None = None) -> list[KeyframeView]:
-        """The views of the ``n`` (default: ``topk``) keyframes that best see what a camera at ``T_wc``
+    def views_near(self, T_wc: np.ndarray, n: int = NEAR_VIEWS) -> list[KeyframeView]:
+        """The views of the ``n`` keyframes that best see what a camera at ``T_wc``
         sees: the nearest in position over the map's median depth plus rotation in radians, turned
         less than ``NEAR_TURN_DEG`` from it (scale-free: a median depth of offset weighs as much as a
         radian of turn)."""
@@ -227,7 +227,7 @@ class Localizer:
         ang = np.arccos(np.clip(cos, -1.0, 1.0))
         score = np.linalg.norm(C - T_wc[:3, 3], axis=1) / med + ang
         score[ang > np.radians(NEAR_TURN_DEG)] = np.inf
-        order = np.argsort(score, kind="stable")[: n or self.topk]
+        order = np.argsort(score, kind="stable")[:n]
         return [self.view(int(k)) for k in order if np.isfinite(score[k])]
 
     def view(self, k: int) -> KeyframeView:
@@ -481,7 +481,7 @@ class Localizer:
         deadline.check("the pose stage")
         t = time.perf_counter()
         est = estimate_pose(feats, depth, intr, views, conf, scene=scene, executor=self._worker, deadline=deadline,
-                            neighbours=lambda T: self.views_near(T, NEAR_VIEWS))
+                            neighbours=self.views_near)
         tm["pose"] = (time.perf_counter() - t) * 1e3
         if feats is None:
             # a colour image with no structure (a covered or blind camera, the lights off): nothing was

@@ -262,7 +262,7 @@ def test_the_keyframes_that_see_a_pose(kitchen, localizer):
     m = localizer.map
     k = len(m) // 2
     T = np.asarray(m.T_wc[k])
-    views = localizer.views_near(T)
+    views = localizer.views_near(T, localizer.topk)
     assert views[0].name == str(m.names[k]) and 2 <= len(views) <= localizer.topk
     assert all(rotation_error_deg(v.T_wc, T) <= NEAR_TURN_DEG for v in views)
     d = [translation_error(v.T_wc, T) for v in views]

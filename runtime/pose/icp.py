@@ -626,17 +626,13 @@ def _quick_scores(src: np.ndarray, st: _Stack, Ts, thr: float, free_space: tuple
 
 def _fit_scores(src: np.ndarray, st: _Stack, Ts, thr: float, free_space: tuple) -> list:
     """Per pose: ``evaluate``'s fitness minus its violation, the ranking of the hypotheses."""
-    on, seen, bad = _surface_tests(src, st, Ts, thr, free_space)
-    out = []
-    for o, v, b in zip(on, seen, bad):
-        n_vis = int(v.sum())
-        out.append(float(o.mean()) - (float((b & ~o).sum() / n_vis) if n_vis else 1.0))
-    return out
+    return _union_scores(src, [st], Ts, thr, free_space)
 
 
 def _union_scores(src: np.ndarray, stacks, Ts, thr: float, free_space: tuple) -> list:
     """``_fit_scores`` against the keyframes of several stacks at once (their union), without
-    stacking them into one: a point is on a surface, seen or in free space when it is so in any."""
+    stacking them into one: a point is on a surface, seen or in free space when it is so in any
+    (one stack: ``_fit_scores`` itself)."""
     on = seen = bad = None
     for st in stacks:
         o, v, b = _surface_tests(src, st, Ts, thr, free_space)
