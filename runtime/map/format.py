@@ -54,8 +54,10 @@ MAP_FORMAT = "rgbd-reloc-map/1"
 # map is rebuilt once rather than kept with an older calibration; the Localizer warns of a map of
 # older rules. 2: the calibrations of session 11 (BENCHMARKS.md "Session 12"); 3: the depth-only
 # search's second opinion, which the gate's calibration meets in its held-out attempts (one suite
-# map's icp gate changed, BENCHMARKS.md "Session 13").
-BUILD_RULES = 3
+# map's icp gate changed, BENCHMARKS.md "Session 13"); 4: the depth-only search's grid reaches two
+# steps along each axis (``IcpConfig.search_reach``), met by the same held-out attempts
+# (BENCHMARKS.md "Session 14").
+BUILD_RULES = 4
 
 
 SMALL_W, SMALL_H = 160, 120

@@ -40,6 +40,9 @@ class IcpConfig:
     search_step: float = 0.15            # metres: translation grid around candidate poses (0: off)
     search_candidates: int = 2           # ... around the first this many candidates
     search_keep: int = 4                 # ... best grid hypotheses (by a quick score) that go to ICP
+    # ... and the six offsets along the camera's axes at this many steps, beyond the 3x3x3 cube (0:
+    # none): a query seen from further off the map's walk than one step (BENCHMARKS.md, "Session 14")
+    search_reach: float = 2.0
     search_points: int = 300             # points of the quick score of the grid hypotheses
     check_points: int = 2500             # source points of the depth check (depth_evidence)
     max_range: float = 6.0               # query depth beyond this is ignored (metres)
@@ -646,13 +649,16 @@ def _union_scores(src: np.ndarray, stacks, Ts, thr: float, free_space: tuple) ->
 
 def _grid_hypotheses(src: np.ndarray, targets, conf: IcpConfig, rng: np.random.Generator) -> list:
     """Translated copies of the first candidates' poses (a 3x3x3 grid of ``search_step`` in each
-    candidate's camera frame), the ``search_keep`` best by ``_quick_scores``."""
+    candidate's camera frame, and the six offsets along its axes at ``search_reach`` steps), the
+    ``search_keep`` best by ``_quick_scores``."""
     if conf.search_step <= 0 or conf.search_keep <= 0:
         return []
     pts = _subsample(src, conf.search_points, rng)
     s = conf.search_step
     offs = [np.array(o) for o in np.stack(np.meshgrid([-s, 0, s], [-s, 0, s], [-s, 0, s]), -1).reshape(-1, 3)
             if np.any(o)]
+    if conf.search_reach > 1.0:
+        offs += [conf.search_reach * s * np.array(e) for e in np.vstack([np.eye(3), -np.eye(3)])]
     poses = []
     for tg in targets.targets[: conf.search_candidates]:
         for o in offs:

@@ -136,6 +136,19 @@ def test_icp_gate_rejects_the_wrong_place(scene):
                                        "depth crosses keyframe free space", "geometry leaves the pose unconstrained")
 
 
+def test_the_search_reaches_a_query_two_steps_off_the_map_walk(kitchen):
+    """Kitchen frame 370 (kitchen-hard-nocolor's query 000370, trusted) against the five keyframes
+    retrieval gave it: the nearest, 402, is 0.22 m to its side and 8 degrees turned. The 3x3x3 grid
+    alone (``search_reach`` 0) ends 0.6 m off and is refused; the axis offsets at two steps reach it."""
+    q = kitchen[370]
+    views = [_view(kitchen[i]) for i in (402, 822, 418, 298, 22)]
+    near = localize_depth(q.depth(), q.intrinsics, views, IcpConfig())
+    assert near.ok, near.reason
+    assert translation_error(near.T_wc, q.pose) < 0.04 and rotation_error_deg(near.T_wc, q.pose) < 2.0
+    cube = localize_depth(q.depth(), q.intrinsics, views, replace(IcpConfig(), search_reach=0.0))
+    assert not cube.ok and translation_error(cube.T_wc, q.pose) > 0.3     # the pose it tested
+
+
 def test_estimate_pose_uses_icp_without_colour_features(scene):
     q = scene["q"]
     est = estimate_pose(Features.empty(128), scene["depth"], q.intrinsics, scene["near"], PoseConfig())
