@@ -40,8 +40,9 @@ class IcpConfig:
     search_step: float = 0.15            # metres: translation grid around candidate poses (0: off)
     search_candidates: int = 2           # ... around the first this many candidates
     search_keep: int = 4                 # ... best grid hypotheses (by a quick score) that go to ICP
-    # ... and the six offsets along the camera's axes at this many steps, beyond the 3x3x3 cube (0:
-    # none): a query seen from further off the map's walk than one step (BENCHMARKS.md, "Session 14")
+    # ... and the six offsets along the camera's axes at this many steps, beyond the 3x3x3 cube (1 or
+    # less: none, the cube has them): a query seen from further off the map's walk than one step
+    # (BENCHMARKS.md, "Session 14")
     search_reach: float = 2.0
     search_points: int = 300             # points of the quick score of the grid hypotheses
     check_points: int = 2500             # source points of the depth check (depth_evidence)
