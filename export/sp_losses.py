@@ -3,7 +3,8 @@
 - Detector: per 8x8 cell a 65-way cross-entropy; the target is the cell's keypoint (one drawn at
   random when the cell has several) or the dustbin (channel 64) when it has none. Cells not wholly
   inside the valid part of a warped image are left out.
-- Descriptor: for every cell pair (hw of image A, h'w' of its warp B by H) the hinge
+- Descriptor: for every cell pair (hw of image A, h'w' of its warp B by H, or of another frame
+  of the same room, ``sp_pairs``) the hinge
   ``lambda_d * s * max(0, m_p - d.d') + (1 - s) * max(0, d.d' - m_n)``, s = 1 when the warped
   centre of hw lies less than ``cell`` pixels from the centre of h'w' (``POS_RADIUS``, 7.5: under
   the identity a cell's four neighbours, exactly 8 px away, are not positives); m_p = 1, m_n = 0.2,
@@ -72,22 +73,25 @@ def inside_t(pts: torch.Tensor, h: int, w: int) -> torch.Tensor:
     return (pts[..., 0] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] >= 0) & (pts[..., 1] <= h - 1)
 
 
-def descriptor_loss(desc_a: torch.Tensor, desc_b: torch.Tensor, H: torch.Tensor,
-                    valid_b: torch.Tensor | None = None) -> tuple[torch.Tensor, float]:
-    """desc_a, desc_b raw (B, D, hc, wc); H (B, 3, 3) maps A pixels to B pixels; valid_b (B, hc, wc).
-    Returns (loss, share of positive pairs)."""
+def descriptor_loss(desc_a: torch.Tensor, desc_b: torch.Tensor, warped: torch.Tensor,
+                    valid_a: torch.Tensor | None = None, valid_b: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, float]:
+    """desc_a, desc_b raw (B, D, hc, wc); warped (B, hc * wc, 2): where each cell centre of A lands
+    in B, in pixels (``warp_torch`` for a homography; far outside the image where it has no
+    correspondence); valid_a (B, hc * wc) bool: A's cells whose correspondence is known (all when
+    None); valid_b (B, hc, wc). Returns (loss, share of positive pairs)."""
     b, d, hc, wc = desc_a.shape
     da = F.normalize(desc_a.reshape(b, d, -1), dim=1)
     db = F.normalize(desc_b.reshape(b, d, -1), dim=1)
     c = cell_centres(hc, wc)
-    warped = warp_torch(H, c)                                  # (B, N, 2)
-    s = (torch.cdist(warped, c[None].expand(b, -1, -1)) <= POS_RADIUS).float()
+    s = (torch.cdist(warped.float(), c[None].expand(b, -1, -1)) <= POS_RADIUS).float()
     dot = torch.einsum("bdn,bdm->bnm", da, db)
     loss = LAMBDA_D * s * torch.relu(POS_MARGIN - dot) + (1 - s) * torch.relu(dot - NEG_MARGIN)
-    if valid_b is None:
-        m = torch.ones_like(loss)
-    else:
-        m = valid_b.reshape(b, 1, -1).float().expand_as(loss)
+    m = torch.ones_like(loss)
+    if valid_b is not None:
+        m = m * valid_b.reshape(b, 1, -1).float()
+    if valid_a is not None:
+        m = m * valid_a.reshape(b, -1, 1).float()
     return (loss * m).sum() / m.sum().clamp(min=1.0), float((s * m).sum() / m.sum().clamp(min=1.0))
 
 

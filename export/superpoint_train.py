@@ -9,7 +9,9 @@
   kept as pseudo ground truth (``OUT/labels.npz``). The images are the project's own: frames of
   ``reloc-synth`` rooms and crops of the bundled public-domain photographs, never 7-Scenes frames.
 - ``--stage superpoint``: detector and descriptor jointly on pairs (a labelled image and its warp
-  by a random homography, both photometrically changed); the paper's hinge descriptor loss.
+  by a random homography, both photometrically changed; and, when the adapt stage ran with
+  ``--rgbd-pairs``, ``rgbd_share`` of each batch two frames of a training room from two poses
+  with their correspondences from depth, ``sp_pairs``); the paper's hinge descriptor loss.
 
 Each stage is seeded, checkpoints to ``OUT/checkpoint.pt`` (a plain dict loadable with
 ``weights_only=True``) and resumes from it with ``--resume``; the losses and the held-out figures
@@ -19,6 +21,7 @@ at 120x160); ``--conf full`` is the paper's network and scale for a GPU machine.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from dataclasses import asdict, dataclass, replace
@@ -34,6 +37,7 @@ from . import sp_losses as L
 from .checkpoint import read_state, write_state
 from .homography import inside, photometric, sample_homography, warp_image, warp_points
 from .shapes import random_shape
+from .sp_pairs import FAR, cell_points, rgbd_pairs
 from .superpoint import TRAINED_FORMAT as FORMAT
 from .superpoint import WIDTHS, SuperPoint, trained_network
 
@@ -58,19 +62,21 @@ class SPConfig:
     nms_radius: int = 4
     homographies: int = 48          # adapt: warps per image (the first is the identity)
     images: int = 600               # adapt: images labelled
+    rgbd_pairs: bool = False        # adapt: the room frames rendered as RGB-D pairs (sp_pairs)
+    rgbd_share: float = 0.5         # superpoint: share of each batch from those pairs, when the labels hold them
 
 
 PRESETS = {
     "cpu": {
         "magicpoint": SPConfig(steps=2500, batch=16),
-        "adapt": SPConfig(homographies=48, images=600),
-        "superpoint": SPConfig(steps=3000, batch=8),
+        "adapt": SPConfig(homographies=48, images=1200, rgbd_pairs=True),
+        "superpoint": SPConfig(steps=4000, batch=8),
     },
     # the paper's network and scale (MagicPoint 200k iterations; SuperPoint at 240x320), for a GPU
     "full": {
         "magicpoint": SPConfig(widths="paper", steps=200_000, batch=64, eval_every=5000, save_every=2000,
                                log_every=200),
-        "adapt": SPConfig(widths="paper", height=240, width=320, homographies=100, images=20_000),
+        "adapt": SPConfig(widths="paper", height=240, width=320, homographies=100, images=20_000, rgbd_pairs=True),
         "superpoint": SPConfig(widths="paper", height=240, width=320, steps=300_000, batch=8, eval_every=5000,
                                save_every=2000, log_every=200),
     },
@@ -90,6 +96,8 @@ def stage_config(stage: str, conf: str = "cpu", **changes) -> SPConfig:
     for k in ("steps", "batch", "homographies", "images", "eval_images"):
         if int(getattr(c, k)) < 1:
             raise ValueError(f"{k} must be at least 1, got {getattr(c, k)}")
+    if not 0.0 <= c.rgbd_share <= 1.0:
+        raise ValueError(f"rgbd_share must lie in [0, 1], got {c.rgbd_share}")
     return c
 
 
@@ -128,26 +136,25 @@ def to_tensor(imgs) -> torch.Tensor:
     return torch.from_numpy(np.stack(imgs).astype(np.float32) / 255.0)[:, None]
 
 
-def adapt_images(count: int, h: int, w: int, seed: int = 0, log=None) -> np.ndarray:
+def adapt_images(count: int, h: int, w: int, seed: int = 0, log=None, rgbd: bool = False
+                 ) -> tuple[np.ndarray, dict | None]:
     """(count, h, w) uint8 gray images of the project's own: frames of ``reloc-synth`` training
-    rooms (two thirds) and random crops of the bundled public-domain photographs (one third)."""
-    from .synth.scene import build_scene
+    rooms (two thirds) and random crops of the bundled public-domain photographs (one third).
+    With ``rgbd`` the room frames are pairs of frames with their cell correspondences
+    (``sp_pairs.rgbd_pairs``), returned beside the images; else 100 frames along each room's map
+    walk, and no pairs."""
     from .synth.textures import PHOTOS, photo
     rng = np.random.default_rng([seed, 17])
     n_photo = count // 3
     n_room = count - n_photo
-    out = []
-    per_scene = 100
-    scenes = (n_room + per_scene - 1) // per_scene
     bar = progress(None, desc="adapt images", total=count, unit="img")
-    for s in range(scenes):
-        sc = build_scene(seed=1000 + seed * 100 + s, conf="train")
-        idx = np.linspace(0, sc.frame_count("map") - 1, min(per_scene, n_room - len(out))).round().astype(int)
-        poses = sc.poses("map")
-        for i in idx:
-            color, _, _ = sc.frame("map", int(i), poses)
-            out.append(cv2.resize(cv2.cvtColor(color, cv2.COLOR_BGR2GRAY), (w, h), interpolation=cv2.INTER_AREA))
-            bar.update(1)
+    pairs = None
+    if rgbd:
+        pairs = rgbd_pairs(n_room // 2, h, w, seed, bar=bar)
+        out = list(pairs.pop("images"))
+        n_photo = count - len(out)
+    else:
+        out = _walk_frames(n_room, h, w, seed, bar)
     names = sorted(PHOTOS)
     for k in range(n_photo):
         g = cv2.cvtColor(photo(names[k % len(names)]), cv2.COLOR_BGR2GRAY)
@@ -158,7 +165,21 @@ def adapt_images(count: int, h: int, w: int, seed: int = 0, log=None) -> np.ndar
         out.append(cv2.resize(g[y:y + ch, x:x + cw], (w, h), interpolation=cv2.INTER_AREA))
         bar.update(1)
     bar.close()
-    return np.stack(out)
+    return np.stack(out), pairs
+
+
+def _walk_frames(n: int, h: int, w: int, seed: int, bar, per_scene: int = 100) -> list[np.ndarray]:
+    from .synth.scene import build_scene
+    out: list[np.ndarray] = []
+    for s in range((n + per_scene - 1) // per_scene):
+        sc = build_scene(seed=1000 + seed * 100 + s, conf="train")
+        idx = np.linspace(0, sc.frame_count("map") - 1, min(per_scene, n - len(out))).round().astype(int)
+        poses = sc.poses("map")
+        for i in idx:
+            color, _, _ = sc.frame("map", int(i), poses)
+            out.append(cv2.resize(cv2.cvtColor(color, cv2.COLOR_BGR2GRAY), (w, h), interpolation=cv2.INTER_AREA))
+            bar.update(1)
+    return out
 
 
 # -- checkpoints -----------------------------------------------------------------------------
@@ -284,16 +305,18 @@ def train_magicpoint(out, c: SPConfig, conf: str = "cpu", resume: bool = False, 
 
 
 @torch.no_grad()
-def adapt(detector, out, c: SPConfig, conf: str = "cpu", images: np.ndarray | None = None, log=None) -> Path:
+def adapt(detector, out, c: SPConfig, conf: str = "cpu", images: np.ndarray | None = None, log=None,
+          pairs: dict | None = None) -> Path:
     """Homographic adaptation of ``detector`` (a checkpoint path) -> ``OUT/labels.npz`` (images,
-    keypoints) and ``OUT/adapt.json`` (settings, detector, figures)."""
+    keypoints; the RGB-D pairs among the images, ``sp_pairs``) and ``OUT/adapt.json`` (settings,
+    detector, figures). ``images`` (and their ``pairs``) replace the rendered ones."""
     log = emitter(log, "train")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state = read_checkpoint(detector)
     net = trained_network(state, str(detector)).eval()
     if images is None:
-        images = adapt_images(c.images, c.height, c.width, c.seed, log)
+        images, pairs = adapt_images(c.images, c.height, c.width, c.seed, log, rgbd=c.rgbd_pairs)
     h, w = images.shape[1:]
     if h % 8 or w % 8:
         raise ValueError(f"adaptation images {h}x{w}: both sides must be multiples of 8")
@@ -317,9 +340,10 @@ def adapt(detector, out, c: SPConfig, conf: str = "cpu", images: np.ndarray | No
         counts.append(len(pts))
     offsets = np.cumsum([0] + counts)
     np.savez_compressed(out / "labels.npz", images=images, keypoints=np.concatenate(kps) if kps else
-                        np.zeros((0, 2), np.float32), offsets=offsets)
+                        np.zeros((0, 2), np.float32), offsets=offsets, **(pairs or {}))
     info = {"stage": "adapt", "conf": conf, "config": asdict(c), "detector": str(Path(detector).resolve()),
             "detector_step": state["step"], "images": int(len(images)), "size": [int(h), int(w)],
+            "rgbd_pairs": int(len(pairs["pairs"])) if pairs else 0,
             "keypoints_per_image": {"median": float(np.median(counts)), "mean": round(float(np.mean(counts)), 1),
                                     "min": int(np.min(counts)), "max": int(np.max(counts))},
             "seconds": round(time.time() - t0, 1)}
@@ -339,10 +363,25 @@ def read_labels(path) -> tuple[np.ndarray, list[np.ndarray]]:
     return z["images"], [z["keypoints"][off[i]:off[i + 1]] for i in range(len(off) - 1)]
 
 
-def pair_batch(rng: np.random.Generator, images, labels, idx, c: SPConfig):
-    """Pairs (A: the image photometrically changed; B: its warp by H, changed again) with labels."""
-    ia, pa, va, ib, pb, vb, Hs = [], [], [], [], [], [], []
+def read_pairs(path) -> dict | None:
+    """The RGB-D pairs of a labels.npz (``sp_pairs``: pairs, warps, known), None when it has none."""
+    path = Path(path)
+    z = np.load(path / "labels.npz" if path.is_dir() else path)
+    if "pairs" not in z.files or len(z["pairs"]) == 0:
+        return None
+    return {k: z[k] for k in ("pairs", "warps", "known")}
+
+
+def pair_batch(rng: np.random.Generator, images, labels, idx, c: SPConfig, rgbd: dict | None = None,
+               rgbd_idx=()):
+    """Pairs with labels: for each of ``idx``, A the image photometrically changed and B its warp
+    by a random homography, changed again; for each of ``rgbd_idx`` (pairs of ``rgbd``), A and B
+    two frames of a room, B warped by a homography half the time. Returns (A images, A points,
+    A valid, B images, B points, B valid, (n, cells, 2) where each cell centre of A lands in B,
+    (n, cells) bool A cells whose correspondence is known)."""
+    ia, pa, va, ib, pb, vb, wp, kn = [], [], [], [], [], [], [], []
     h, w = c.height, c.width
+    cen = cell_points(h, w)
     for i in idx:
         img, p = images[i], labels[i]
         ia.append(photometric(rng, img))
@@ -352,8 +391,25 @@ def pair_batch(rng: np.random.Generator, images, labels, idx, c: SPConfig):
         ib.append(b)
         pb.append(q)
         vb.append(v)
-        Hs.append(H)
-    return ia, pa, va, ib, pb, vb, np.stack(Hs)
+        wp.append(warp_points(H, cen))
+        kn.append(np.ones(len(cen), bool))
+    for k in rgbd_idx:
+        a, b = rgbd["pairs"][k]
+        ia.append(photometric(rng, images[a]))
+        pa.append(labels[a])
+        va.append(np.ones((h, w), np.uint8))
+        known, warped = rgbd["known"][k], rgbd["warps"][k]
+        if rng.uniform() < 0.5:
+            img, q, v, H = augmented(rng, images[b], labels[b])
+            warped = np.where((warped > FAR / 2).all(1, keepdims=True), warp_points(H, warped), warped)
+        else:
+            img, q, v = photometric(rng, images[b]), labels[b], np.ones((h, w), np.uint8)
+        ib.append(img)
+        pb.append(q)
+        vb.append(v)
+        wp.append(warped.astype(np.float32))
+        kn.append(known)
+    return ia, pa, va, ib, pb, vb, np.stack(wp), np.stack(kn)
 
 
 def _pair_heads(net: SuperPoint, batch):
@@ -366,36 +422,41 @@ def _pair_heads(net: SuperPoint, batch):
 def superpoint_losses(net: SuperPoint, batch, gen, c: SPConfig, heads=None):
     """The detector losses of both images plus the descriptor loss; ``heads``: the network's
     outputs on the batch when already computed (``_pair_heads``)."""
-    ia, pa, va, ib, pb, vb, Hs = batch
+    ia, pa, va, ib, pb, vb, warped, known = batch
     la, da, lb, db = heads if heads is not None else _pair_heads(net, batch)
     vcb = L.cell_valid(torch.from_numpy(np.stack(vb))[:, None])
     det = L.detector_loss(la, L.cell_labels(L.keypoint_map(pa, c.height, c.width), gen)) + \
         L.detector_loss(lb, L.cell_labels(L.keypoint_map(pb, c.height, c.width), gen), vcb)
-    desc, pos = L.descriptor_loss(da, db, torch.from_numpy(Hs), vcb)
+    desc, pos = L.descriptor_loss(da, db, torch.from_numpy(warped), torch.from_numpy(known), vcb)
     return det + desc, {"detector": float(det.detach()), "descriptor": float(desc.detach()), "positives": pos}
 
 
 @torch.no_grad()
-def heldout_pairs(net: SuperPoint, images, labels, idx, c: SPConfig) -> dict:
-    """Held-out images: the losses, and the share of cells of A whose nearest descriptor in B
-    (over all of B's cells) is the cell they warp to."""
+def heldout_pairs(net: SuperPoint, images, labels, idx, c: SPConfig, rgbd: dict | None = None,
+                  rgbd_idx=()) -> dict:
+    """Held-out images (and RGB-D pairs): the losses, and the share of cells of A whose nearest
+    descriptor in B (over all of B's cells) is the cell they land on (``_nn`` per kind of pair)."""
     rng = np.random.default_rng([c.seed, 98])
     net.eval()
-    batch = pair_batch(rng, images, labels, idx, c)
-    heads = _pair_heads(net, batch)
-    loss, parts = superpoint_losses(net, batch, torch.Generator().manual_seed(0), c, heads)
-    _, da, _, db = heads
-    b, d, hc, wc = da.shape
-    fa = torch.nn.functional.normalize(da.reshape(b, d, -1), dim=1)
-    fb = torch.nn.functional.normalize(db.reshape(b, d, -1), dim=1)
-    cen = L.cell_centres(hc, wc)
-    warped = L.warp_torch(torch.from_numpy(batch[6]), cen)          # (B, N, 2)
-    near = torch.cdist(warped, cen[None].expand(b, -1, -1)).argmin(2)
-    ok = L.inside_t(warped, c.height, c.width)
-    best = torch.einsum("bdn,bdm->bnm", fa, fb).argmax(2)
-    hit = ((best == near) & ok).sum().item() / max(ok.sum().item(), 1)
-    return {"heldout_loss": round(float(loss), 5), "heldout_detector": round(parts["detector"], 5),
-            "heldout_descriptor": round(parts["descriptor"], 5), "heldout_nn_cell": round(hit, 4)}
+    out = {}
+    kinds = [("", list(idx), [])] + ([("_rgbd", [], list(rgbd_idx))] if len(rgbd_idx) else [])
+    for tag, hi, ri in kinds:
+        batch = pair_batch(rng, images, labels, hi, c, rgbd, ri)
+        heads = _pair_heads(net, batch)
+        loss, parts = superpoint_losses(net, batch, torch.Generator().manual_seed(0), c, heads)
+        _, da, _, db = heads
+        b, d, hc, wc = da.shape
+        fa = torch.nn.functional.normalize(da.reshape(b, d, -1), dim=1)
+        fb = torch.nn.functional.normalize(db.reshape(b, d, -1), dim=1)
+        cen = L.cell_centres(hc, wc)
+        warped = torch.from_numpy(batch[6])                              # (B, N, 2)
+        near = torch.cdist(warped, cen[None].expand(b, -1, -1)).argmin(2)
+        ok = L.inside_t(warped, c.height, c.width) & torch.from_numpy(batch[7])
+        best = torch.einsum("bdn,bdm->bnm", fa, fb).argmax(2)
+        hit = ((best == near) & ok).sum().item() / max(ok.sum().item(), 1)
+        out.update({f"heldout{tag}_loss": round(float(loss), 5), f"heldout{tag}_detector": round(parts["detector"], 5),
+                    f"heldout{tag}_descriptor": round(parts["descriptor"], 5), f"heldout{tag}_nn_cell": round(hit, 4)})
+    return out
 
 
 def train_superpoint(labels, out, c: SPConfig, conf: str = "cpu", init=None, resume: bool = False, log=None) -> Path:
@@ -403,6 +464,7 @@ def train_superpoint(labels, out, c: SPConfig, conf: str = "cpu", init=None, res
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     images, kps = read_labels(labels)
+    rgbd = read_pairs(labels) if c.rgbd_share > 0 else None
     if images.shape[1:] != (c.height, c.width):
         raise ValueError(f"labels are {images.shape[1]}x{images.shape[2]} images; the stage is set for "
                          f"{c.height}x{c.width} (--height/--width)")
@@ -411,6 +473,17 @@ def train_superpoint(labels, out, c: SPConfig, conf: str = "cpu", init=None, res
         raise ValueError(f"{labels}: {len(images)} labelled images; the stage needs at least {n_hold + c.batch}")
     hold = np.arange(len(images) - n_hold, len(images))
     train = np.arange(len(images) - n_hold)
+    n_rgbd = int(round(c.batch * c.rgbd_share)) if rgbd is not None else 0
+    rgbd_train = rgbd_hold = np.zeros(0, int)
+    if n_rgbd:
+        # the last tenth of the pairs held out, and their images kept out of every training pair
+        pimg = rgbd["pairs"]
+        cut = int(pimg[len(pimg) - max(2, len(pimg) // 10), :].min())
+        rgbd_hold = np.flatnonzero(pimg.min(1) >= cut)
+        rgbd_train = np.flatnonzero(pimg.max(1) < cut)
+        train = train[(train < cut) | (train > pimg.max())]
+        if len(rgbd_train) < n_rgbd:
+            raise ValueError(f"{labels}: {len(rgbd_train)} RGB-D training pairs; a batch needs {n_rgbd}")
     torch.manual_seed(c.seed)
     net = SuperPoint("bn", WIDTHS[c.widths])
     if init is not None and not (resume and (out / "checkpoint.pt").is_file()):
@@ -421,10 +494,11 @@ def train_superpoint(labels, out, c: SPConfig, conf: str = "cpu", init=None, res
         log(f"starting from {init} ({st['stage']}, step {st['step']})")
 
     def batch_fn(rng):
-        return pair_batch(rng, images, kps, rng.choice(train, c.batch, replace=False), c)
+        ri = rng.choice(rgbd_train, n_rgbd, replace=False) if n_rgbd else ()
+        return pair_batch(rng, images, kps, rng.choice(train, c.batch - n_rgbd, replace=False), c, rgbd, ri)
 
     return _train_loop("superpoint", out, c, conf, net, batch_fn, lambda n, b, g: superpoint_losses(n, b, g, c),
-                       lambda n: heldout_pairs(n, images, kps, hold, c), resume, log,
+                       lambda n: heldout_pairs(n, images, kps, hold, c, rgbd, rgbd_hold), resume, log,
                        extra={"labels": str(Path(labels).resolve()), "init": str(init) if init else None})
 
 
@@ -444,6 +518,12 @@ def add_command(sub) -> None:
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--images", type=int, default=None, help="adapt: images to label")
     p.add_argument("--homographies", type=int, default=None, help="adapt: warps per image")
+    p.add_argument("--rgbd-pairs", action=argparse.BooleanOptionalAction, default=None,
+                   help="adapt: render the room frames as pairs of RGB-D frames with their correspondences, "
+                        "for the superpoint stage's --rgbd-share (default: on)")
+    p.add_argument("--rgbd-share", type=float, default=None,
+                   help="superpoint: share of each batch from pairs of RGB-D frames of a room (labels of "
+                        "the adapt stage hold them; 0: homography pairs only)")
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -456,7 +536,8 @@ def _cmd(a) -> Path:
     if a.threads:
         torch.set_num_threads(a.threads)
     c = stage_config(a.stage, a.conf, steps=a.steps, batch=a.batch, lr=a.lr, images=a.images,
-                     homographies=a.homographies, height=a.height, width=a.width, seed=a.seed)
+                     homographies=a.homographies, height=a.height, width=a.width, seed=a.seed,
+                     rgbd_pairs=a.rgbd_pairs, rgbd_share=a.rgbd_share)
     if a.stage == "magicpoint":
         return train_magicpoint(a.out, c, a.conf, resume=a.resume)
     if a.stage == "adapt":

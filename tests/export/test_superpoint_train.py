@@ -80,8 +80,9 @@ def test_descriptor_loss_prefers_corresponding_cells():
     torch.manual_seed(0)
     d = torch.randn(2, 32, 15, 20)
     H = torch.from_numpy(np.stack([np.eye(3)] * 2))
-    same, pos = L.descriptor_loss(d, d, H)
-    shuffled, _ = L.descriptor_loss(d, d[:, :, torch.randperm(15)], H)
+    warped = L.warp_torch(H, L.cell_centres(15, 20))
+    same, pos = L.descriptor_loss(d, d, warped)
+    shuffled, _ = L.descriptor_loss(d, d[:, :, torch.randperm(15)], warped)
     assert pos == pytest.approx(1 / 300)          # under the identity a cell's positive is itself
     assert float(same) < 0.1 * float(shuffled)
 
@@ -139,6 +140,52 @@ def test_adapt_and_superpoint_stages(tmp_path, detector):
     log = [json.loads(x) for x in (tmp_path / "sp" / "log.jsonl").read_text().splitlines()]
     assert "heldout_nn_cell" in log[-1] and np.isfinite(log[-1]["descriptor"])
     assert labels.is_file()
+
+
+def test_rgbd_pairs_correspond_on_rendered_frames():
+    """Two frames of a training room: each cell of A lands on the same surface in B (grey patches
+    around corresponding points agree far better than around random ones); with B = A every cell
+    with depth lands on itself."""
+    from rgbd_reloc.export.sp_pairs import FAR, cell_points, correspondences, rgbd_pairs
+    d = rgbd_pairs(3, 120, 160, seed=0, per_scene=3)
+    assert d["images"].shape == (6, 120, 160) and d["warps"].shape == (6, 300, 2)
+    assert np.array_equal(d["pairs"][:2], [[0, 1], [1, 0]])
+    cen = cell_points(120, 160)
+    rng = np.random.default_rng(0)
+    ncc = {"match": [], "random": []}
+    for k, (a, b) in enumerate(d["pairs"]):
+        assert d["seen"][k].mean() >= 0.25 and np.all(d["warps"][k][~d["seen"][k]] == FAR)
+        A, B = d["images"][a].astype(float), d["images"][b].astype(float)
+        for (x, y), (u, v), ok in zip(cen.round().astype(int), d["warps"][k].round().astype(int), d["seen"][k]):
+            if not (ok and 5 <= u < 155 and 5 <= v < 115 and 5 <= x < 155 and 5 <= y < 115):
+                continue
+            pa = A[y - 4:y + 5, x - 4:x + 5].ravel()
+            for tag, (uu, vv) in (("match", (u, v)), ("random", (rng.integers(5, 155), rng.integers(5, 115)))):
+                pb = B[vv - 4:vv + 5, uu - 4:uu + 5].ravel()
+                pa0, pb0 = pa - pa.mean(), pb - pb.mean()
+                ncc[tag].append(pa0 @ pb0 / (np.linalg.norm(pa0) * np.linalg.norm(pb0) + 1e-6))
+    assert np.median(ncc["match"]) > 0.5 and np.median(ncc["random"]) < 0.2, \
+        (np.median(ncc["match"]), np.median(ncc["random"]))
+    depth = np.full((480, 640), 2.0, np.float32)
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    w, known, seen = correspondences(depth, np.eye(4), depth, np.eye(4), K, 120, 160)
+    assert known.all() and seen.all() and np.abs(w - cen).max() < 1e-3
+
+
+def test_superpoint_stage_learns_from_rgbd_pairs(tmp_path, detector):
+    """Labels with RGB-D pairs: half of each batch is drawn from them, the held-out pairs are
+    judged apart, and the descriptor loss on them falls."""
+    from rgbd_reloc.export.superpoint_train import adapt_images, read_pairs, train_superpoint
+    images, pairs = adapt_images(60, 120, 160, seed=0, log=lambda *a: None, rgbd=True)
+    assert images.shape == (60, 120, 160) and len(pairs["pairs"]) == 40
+    c = stage_config("adapt", "cpu", homographies=4, threshold=0.002)
+    adapt(detector, tmp_path / "adapt", c, images=images, pairs=pairs, **QUIET)
+    assert read_pairs(tmp_path / "adapt")["warps"].shape == (40, 300, 2)
+    c = stage_config("superpoint", "cpu", steps=40, batch=4, log_every=20, eval_every=40, save_every=40)
+    train_superpoint(tmp_path / "adapt", tmp_path / "sp", c, init=detector, **QUIET)
+    log = [json.loads(x) for x in (tmp_path / "sp" / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["heldout_rgbd_descriptor"] < log[0]["heldout_rgbd_descriptor"]
+    assert 0.0 <= log[-1]["heldout_rgbd_nn_cell"] <= 1.0
 
 
 def test_cli_errors(tmp_path, capsys):
