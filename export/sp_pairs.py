@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from rgbd_reloc.runtime.core.camera import Intrinsics
+from rgbd_reloc.runtime.core.geometry import inv_se3, project, transform
 
-from .sp_losses import CELL
+from .sp_losses import CELL, cell_centres
 
 VISIBLE_REL = 0.05          # B's depth within this share of the projected depth: the point is seen
 OVERLAP = (0.35, 0.85)      # share of A's points inside B's view for a partner frame
@@ -26,20 +28,20 @@ MIN_SHARED = 0.25           # share of A's cells with a correspondence in B, els
 
 
 def cell_points(h: int, w: int) -> np.ndarray:
-    """(N, 2) float64 pixel (x, y) of the 8x8 cell centres of an h x w image, row-major (as
-    ``sp_losses.cell_centres``)."""
-    ys, xs = np.mgrid[0:h // CELL, 0:w // CELL]
-    return np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64) * CELL + (CELL - 1) / 2.0
+    """(N, 2) float64 pixel (x, y) of the 8x8 cell centres of an h x w image (``cell_centres``)."""
+    return cell_centres(h // CELL, w // CELL).numpy().astype(np.float64)
 
 
 def correspondences(depth_a: np.ndarray, T_a: np.ndarray, depth_b: np.ndarray, T_b: np.ndarray,
-                    K: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    intr: Intrinsics, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the cell centres of A (an ``h x w`` image of a full-resolution frame with intrinsics
-    ``K`` and depth ``depth_a``) land in B.
+    ``intr`` and depth ``depth_a``) land in B.
 
     Returns (warped (N, 2) float32 pixels of B at ``h x w``, ``FAR`` where it is not seen; known
     (N,) bool: A has depth there; seen (N,) bool: the point is inside B and not hidden there).
-    A cell that is known but not seen has no match in B: every cell of B is a negative for it."""
+    A cell that is known but not seen has no match in B: every cell of B is a negative for it.
+    Depth is read at the nearest pixel (a cell centre is no keypoint: ``lift_keypoints``' edge
+    rejection would drop the cells on every depth edge, which are negatives worth keeping)."""
     H, W = depth_a.shape
     sx, sy = W / w, H / h
     c = cell_points(h, w)
@@ -47,29 +49,25 @@ def correspondences(depth_a: np.ndarray, T_a: np.ndarray, depth_b: np.ndarray, T
     v = (c[:, 1] + 0.5) * sy - 0.5
     z = depth_a[np.clip(np.round(v).astype(int), 0, H - 1), np.clip(np.round(u).astype(int), 0, W - 1)]
     known = z > 0
-    Ki = np.linalg.inv(K)
-    P = (Ki @ np.stack([u, v, np.ones_like(u)])) * z           # A camera frame
-    T_ba = np.linalg.inv(T_b) @ T_a
-    Q = T_ba[:3, :3] @ P + T_ba[:3, 3:4]
-    zb = Q[2]
-    front = zb > 1e-9
-    pb = K @ Q
-    ub = np.where(front, pb[0] / np.where(front, pb[2], 1.0), -1e6)
-    vb = np.where(front, pb[1] / np.where(front, pb[2], 1.0), -1e6)
+    P = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], 1)   # A camera frame
+    Q = transform(inv_se3(T_b) @ T_a, P)
+    front = Q[:, 2] > 1e-9
+    ub, vb = np.where(front[:, None], project(np.where(front[:, None], Q, 1.0), intr), -1e6).T
     inside = front & (ub >= -0.5) & (ub <= W - 0.5) & (vb >= -0.5) & (vb <= H - 0.5)
-    db = np.zeros_like(zb)
+    db = np.zeros(len(Q))
     iu = np.clip(np.round(ub).astype(int), 0, W - 1)
     iv = np.clip(np.round(vb).astype(int), 0, H - 1)
     db[inside] = depth_b[iv[inside], iu[inside]]
-    seen = known & inside & (db > 0) & (np.abs(db - zb) <= VISIBLE_REL * zb)
+    seen = known & inside & (db > 0) & (np.abs(db - Q[:, 2]) <= VISIBLE_REL * Q[:, 2])
     warped = np.stack([(ub + 0.5) / sx - 0.5, (vb + 0.5) / sy - 0.5], 1)
     warped[~seen] = FAR                               # hidden or outside: no cell of B is its match
     return warped.astype(np.float32), known, seen
 
 
-def view_overlap(points_w: np.ndarray, T_cands: np.ndarray, K: np.ndarray, W: int, H: int) -> np.ndarray:
+def view_overlap(points_w: np.ndarray, T_cands: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Share of world points ``points_w`` (M, 3) inside the view of each camera pose (C, 4, 4),
-    occlusion ignored."""
+    occlusion ignored; all poses at once (``geometry.project`` takes one)."""
+    K, W, H = intr.K, intr.width, intr.height
     R = np.transpose(T_cands[:, :3, :3], (0, 2, 1))             # R_cw
     t = -np.einsum("cij,cj->ci", R, T_cands[:, :3, 3])
     Q = np.einsum("cij,mj->cmi", R, points_w) + t[:, None]
@@ -90,18 +88,17 @@ def rgbd_pairs(n: int, h: int, w: int, seed: int = 0, per_scene: int = 50, bar=N
     room's map walk; seeds 1000 + 100 * seed + k, as the adaptation images).
 
     Returns {"images": (2n, h, w) uint8 (pair k is images 2k, 2k + 1), "pairs": (2n, 2) int (both
-    orders), "warps": (2n, N, 2) float32, "known": (2n, N) bool, "seen": (2n, N) bool}."""
+    orders), "warps": (2n, N, 2) float32 (``FAR`` where not seen), "known": (2n, N) bool}."""
     from .synth.scene import build_scene
     rng = np.random.default_rng([seed, 23])
-    images, pairs, warps, known, seen = [], [], [], [], []
+    images, pairs, warps, known = [], [], [], []
     scene = 0
     while len(images) < 2 * n:
         if scene > 3 * (n // max(per_scene, 1) + 1):
             raise RuntimeError(f"{scene} training rooms gave only {len(images) // 2} of {n} pairs")
         sc = build_scene(seed=1000 + seed * 100 + scene, conf="train")
         scene += 1
-        K = sc.intrinsics.K
-        W, H = sc.intrinsics.width, sc.intrinsics.height
+        intr = sc.intrinsics
         walks = {name: sc.poses(name) for name in sc.paths}
         cand = [(name, i) for name, P in walks.items() for i in range(len(P))]
         T_c = np.stack([walks[name][i] for name, i in cand])
@@ -112,26 +109,25 @@ def rgbd_pairs(n: int, h: int, w: int, seed: int = 0, per_scene: int = 50, bar=N
             if len(pick) == 0:
                 continue
             pick = rng.choice(pick, min(400, len(pick)), replace=False)
-            vv, uu = np.divmod(pick, W)
-            P = (np.linalg.inv(K) @ np.stack([uu, vv, np.ones_like(uu)])) * da.ravel()[pick]
-            Pw = (Ta[:3, :3] @ P + Ta[:3, 3:4]).T
-            ov = view_overlap(Pw, T_c, K, W, H)
+            vv, uu = np.divmod(pick, intr.width)
+            z = da.ravel()[pick]
+            Pw = transform(Ta, np.stack([(uu - intr.cx) * z / intr.fx, (vv - intr.cy) * z / intr.fy, z], 1))
+            ov = view_overlap(Pw, T_c, intr)
             ok = np.flatnonzero((ov >= OVERLAP[0]) & (ov <= OVERLAP[1]))
             for j in rng.permutation(ok)[:3]:
                 name, k = cand[j]
                 cb, db, Tb = sc.frame(name, k, walks[name])
-                wab, kab, sab = correspondences(da, Ta, db, Tb, K, h, w)
+                wab, kab, sab = correspondences(da, Ta, db, Tb, intr, h, w)
                 if sab.sum() < MIN_SHARED * len(sab):
                     continue
-                wba, kba, sba = correspondences(db, Tb, da, Ta, K, h, w)
+                wba, kba, _ = correspondences(db, Tb, da, Ta, intr, h, w)
                 a = len(images)
                 images += [_gray(ca, h, w), _gray(cb, h, w)]
                 pairs += [(a, a + 1), (a + 1, a)]
                 warps += [wab, wba]
                 known += [kab, kba]
-                seen += [sab, sba]
                 if bar is not None:
                     bar.update(2)
                 break
     return {"images": np.stack(images), "pairs": np.array(pairs, np.int64), "warps": np.stack(warps),
-            "known": np.stack(known), "seen": np.stack(seen)}
+            "known": np.stack(known)}

@@ -154,9 +154,10 @@ def test_rgbd_pairs_correspond_on_rendered_frames():
     rng = np.random.default_rng(0)
     ncc = {"match": [], "random": []}
     for k, (a, b) in enumerate(d["pairs"]):
-        assert d["seen"][k].mean() >= 0.25 and np.all(d["warps"][k][~d["seen"][k]] == FAR)
+        seen = (d["warps"][k] > FAR / 2).all(1)
+        assert seen.mean() >= 0.25 and np.all(d["warps"][k][~seen] == FAR) and d["known"][k][seen].all()
         A, B = d["images"][a].astype(float), d["images"][b].astype(float)
-        for (x, y), (u, v), ok in zip(cen.round().astype(int), d["warps"][k].round().astype(int), d["seen"][k]):
+        for (x, y), (u, v), ok in zip(cen.round().astype(int), d["warps"][k].round().astype(int), seen):
             if not (ok and 5 <= u < 155 and 5 <= v < 115 and 5 <= x < 155 and 5 <= y < 115):
                 continue
             pa = A[y - 4:y + 5, x - 4:x + 5].ravel()
@@ -166,9 +167,10 @@ def test_rgbd_pairs_correspond_on_rendered_frames():
                 ncc[tag].append(pa0 @ pb0 / (np.linalg.norm(pa0) * np.linalg.norm(pb0) + 1e-6))
     assert np.median(ncc["match"]) > 0.5 and np.median(ncc["random"]) < 0.2, \
         (np.median(ncc["match"]), np.median(ncc["random"]))
+    from rgbd_reloc.runtime.core.camera import Intrinsics
     depth = np.full((480, 640), 2.0, np.float32)
-    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
-    w, known, seen = correspondences(depth, np.eye(4), depth, np.eye(4), K, 120, 160)
+    intr = Intrinsics(640, 480, 525.0, 525.0, 319.5, 239.5)
+    w, known, seen = correspondences(depth, np.eye(4), depth, np.eye(4), intr, 120, 160)
     assert known.all() and seen.all() and np.abs(w - cen).max() < 1e-3
 
 
