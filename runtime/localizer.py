@@ -520,6 +520,8 @@ def _decision(est, conf: PoseConfig) -> dict:
         d["refinement"] = det["refine_why"]
     if "colour" in det:
         d["colour"] = det["colour"]
+    if est.method in ("kabsch", "pnp") and est.T_attempt is not None:   # the share the gate tested
+        d["inlier_ratio"] = float(est.inlier_ratio)
     if "depth_fitness" in det:          # the depth check of a feature pose (the gate's evidence)
         d["depth_check"] = {"fitness": float(det["depth_fitness"]), "violation": float(det["depth_violation"])}
     if est.method == "icp":

@@ -56,8 +56,9 @@ MAP_FORMAT = "rgbd-reloc-map/1"
 # search's second opinion, which the gate's calibration meets in its held-out attempts (one suite
 # map's icp gate changed, BENCHMARKS.md "Session 13"); 4: the depth-only search's grid reaches two
 # steps along each axis (``IcpConfig.search_reach``), met by the same held-out attempts
-# (BENCHMARKS.md "Session 14").
-BUILD_RULES = 4
+# (BENCHMARKS.md "Session 14"); 5: the gate's inlier ratio at 0.05 (``PoseConfig.min_inlier_ratio``),
+# which the gate's calibration applies to its held-out attempts (BENCHMARKS.md "Session 16").
+BUILD_RULES = 5
 
 
 SMALL_W, SMALL_H = 160, 120

@@ -43,7 +43,11 @@ class PoseConfig:
     # gate (calibrated on map frames with scripts/pose_dev/calibrate_gate.py, docs/pose.md)
     min_correspondences: int = 8
     min_inliers: int = 12                # unique query keypoints among the inliers
-    min_inlier_ratio: float = 0.10       # inliers / matched query keypoints
+    # unique inlier query keypoints / unique matched query keypoints, over every pooled candidate.
+    # It measures the descriptor's distinctiveness as much as the pose (the depth check judges the
+    # pose): at 0.10 it refused dozens of correct SuperPoint poses a walk where XFeat never came near
+    # it; at 0.03 and below poses matched at a repeated texture's copy pass. BENCHMARKS.md "Session 16"
+    min_inlier_ratio: float = 0.05
     # 2nd principal std of the inlier 3D points (metres at ref_depth: the test scales it with the
     # inliers' own median range, so that a view of a near desk is held to what a view of a wall
     # twice as far would be)

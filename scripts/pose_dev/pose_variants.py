@@ -6,7 +6,8 @@
 
 Each variant is a ``reloc-run`` output folder (OUT/NAME, resumable) from ``run_queries`` with
 ``pose=PoseConfig(**overrides)``; prints full success (5 cm / 5 deg), precision, share reported and
-the median errors of each.
+the median errors of each, then every query whose status (correct within 5 cm / 5 deg, wrong,
+refused) differs from the first variant's, with both reasons.
 """
 from __future__ import annotations
 
@@ -14,6 +15,9 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+from rgbd_reloc.runtime.core.geometry import rotation_error_deg, translation_error
+from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.pose.config import PoseConfig, with_overrides
 from rgbd_reloc.runtime.runner import run_queries
 
@@ -29,6 +33,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     print("| variant | full 5cm/5deg | precision | reported | med t cm | med r deg |")
     print("|---|---|---|---|---|---|")
+    gt = {f.name: f.pose for f in open_frames(a.queries)}
+    statuses = {}
     for spec in a.variant:
         name, _, js = spec.partition("=")
         conf = with_overrides(PoseConfig(), **json.loads(js or "{}"))
@@ -36,7 +42,28 @@ def main(argv=None) -> int:
         m = s["metrics"]
         print(f"| {name} | {100 * m['success_5cm_5deg']:.1f} % | {100 * m['precision_5cm_5deg']:.1f} % | "
               f"{100 * m['reported']:.1f} % | {m['median_translation_cm']:.2f} | {m['median_rotation_deg']:.2f} |")
+        statuses[name] = _statuses(a.out / name, gt)
+    first, *rest = statuses
+    for name in rest:
+        for q, (st, why) in statuses[name].items():
+            st0, why0 = statuses[first].get(q, ("-", ""))
+            if st != st0:
+                print(f"{name} {q}: {st0} -> {st} [{why0}] -> [{why}]")
     return 0
+
+
+def _statuses(run, gt) -> dict:
+    """query name -> ("correct" | "wrong" | "refused", reason) of a run folder's results.jsonl."""
+    out = {}
+    for line in (Path(run) / "results.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        st = "refused"
+        if r["ok"] and r["name"] in gt:
+            T = np.array(r["pose"])
+            good = translation_error(T, gt[r["name"]]) <= 0.05 and rotation_error_deg(T, gt[r["name"]]) <= 5.0
+            st = "correct" if good else "wrong"
+        out[r["name"]] = (st, r["reason"][:100])
+    return out
 
 
 if __name__ == "__main__":

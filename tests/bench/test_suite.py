@@ -287,3 +287,25 @@ def test_covariance_covers_the_suite_errors(suite_rows):
     inside = sum(r["inside_95_position"] * r["covariance_poses"] for r in rows if r["covariance_poses"])
     assert n >= 50, [(r["protocol"], r["covariance_poses"]) for r in rows]
     assert 0.85 <= inside / n <= 0.99, [(r["protocol"], r["covariance_poses"], r["inside_95_position"]) for r in rows]
+
+
+def test_superpoint_poses_at_a_low_inlier_ratio_are_reported(suite, tmp_path):
+    """The gate's inlier ratio measures the descriptor as much as the pose: with the project's
+    SuperPoint these ci-suite room queries (one of each walk) have 0.05-0.10 of their matched
+    query keypoints among the inliers, and their feature poses are right; a gate at the 0.10 of
+    before session 16 refused all three (BENCHMARKS.md "Session 16")."""
+    import rgbd_reloc.runtime as rt
+    from rgbd_reloc.runtime.pose.config import PoseConfig
+    from tolerances import SUCCESS_DEG, SUCCESS_M
+    path = rt.build_map(suite / "room" / "map", tmp_path / "room-sp.map", features="superpoint",
+                        global_desc="hybrid", log=lambda m: None)
+    loc = rt.Localizer.from_map(path)
+    try:
+        for walk, name in (("loop", "000000"), ("fast", "000003"), ("rotation", "000006")):
+            fr = next(f for f in open_frames(suite / "room" / f"query-{walk}") if f.name == name)
+            r = loc.localize(*fr.rgbd(), fr.intrinsics)
+            assert r.ok and r.method == "kabsch", (walk, r.reason)
+            assert g.translation_error(r.pose, fr.pose) < SUCCESS_M and g.rotation_error_deg(r.pose, fr.pose) < SUCCESS_DEG
+            assert PoseConfig().min_inlier_ratio <= r.decision["inlier_ratio"] < 0.10, (walk, r.decision)
+    finally:
+        loc.close()
