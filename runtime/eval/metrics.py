@@ -19,6 +19,7 @@ from ..core.geometry import rotation_error_deg, translation_error
 from ..pose.covariance import CHI2_3_95, mahalanobis
 
 RETRIEVAL_T, RETRIEVAL_R = 0.30, 30.0
+SUCCESS_T, SUCCESS_R = 0.05, 5.0        # full success: within 5 cm and 5 degrees
 
 
 def _pose_errors(T_est, T_gt) -> tuple[float, float]:
@@ -26,6 +27,15 @@ def _pose_errors(T_est, T_gt) -> tuple[float, float]:
     if T_est is None:
         return math.inf, math.inf
     return translation_error(np.asarray(T_est), T_gt), rotation_error_deg(np.asarray(T_est), T_gt)
+
+
+def frame_status(record: dict, T_gt) -> str:
+    """One results.jsonl record against its ground truth: "correct" (a pose within 5 cm and 5
+    degrees), "wrong" (a pose outside) or "refused" (none)."""
+    if not record.get("ok") or record.get("pose") is None:
+        return "refused"
+    t, a = _pose_errors(np.asarray(record["pose"], dtype=np.float64), np.asarray(T_gt))
+    return "correct" if t <= SUCCESS_T and a <= SUCCESS_R else "wrong"
 
 
 def evaluate(results: list[dict], ground_truth: dict, keyframe_poses: dict | None = None) -> dict:
@@ -58,11 +68,11 @@ def evaluate(results: list[dict], ground_truth: dict, keyframe_poses: dict | Non
     def share(mask) -> float:
         return float(np.mean(mask)) if n else float("nan")
 
-    s5 = (te <= 0.05) & (re_ <= 5.0)
+    s5 = (te <= SUCCESS_T) & (re_ <= SUCCESS_R)
     out = {
         "queries": n,
-        "translation_success_5cm": share(te <= 0.05),
-        "rotation_success_5deg": share(re_ <= 5.0),
+        "translation_success_5cm": share(te <= SUCCESS_T),
+        "rotation_success_5deg": share(re_ <= SUCCESS_R),
         "success_5cm_5deg": share(s5),
         "success_10cm_10deg": share((te <= 0.10) & (re_ <= 10.0)),
         "median_translation_cm": float(np.median(te) * 100) if n else float("nan"),

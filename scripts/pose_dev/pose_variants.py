@@ -15,8 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-from rgbd_reloc.runtime.core.geometry import rotation_error_deg, translation_error
+from rgbd_reloc.runtime.eval.metrics import frame_status
 from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.pose.config import PoseConfig, with_overrides
 from rgbd_reloc.runtime.runner import run_queries
@@ -53,17 +52,9 @@ def main(argv=None) -> int:
 
 
 def _statuses(run, gt) -> dict:
-    """query name -> ("correct" | "wrong" | "refused", reason) of a run folder's results.jsonl."""
-    out = {}
-    for line in (Path(run) / "results.jsonl").read_text().splitlines():
-        r = json.loads(line)
-        st = "refused"
-        if r["ok"] and r["name"] in gt:
-            T = np.array(r["pose"])
-            good = translation_error(T, gt[r["name"]]) <= 0.05 and rotation_error_deg(T, gt[r["name"]]) <= 5.0
-            st = "correct" if good else "wrong"
-        out[r["name"]] = (st, r["reason"][:100])
-    return out
+    """query name -> (``metrics.frame_status``, reason) of a run folder's results.jsonl."""
+    records = (json.loads(line) for line in (Path(run) / "results.jsonl").read_text().splitlines())
+    return {r["name"]: (frame_status(r, gt[r["name"]]), r["reason"][:100]) for r in records if r["name"] in gt}
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from rgbd_reloc.export.synth.suite import (
 from rgbd_reloc.runtime.bench.suite import parse_protocol, read_suite, trusted_metrics
 from rgbd_reloc.runtime.cli.bench import main as bench_main
 from rgbd_reloc.runtime.core import geometry as g
-from rgbd_reloc.runtime.eval.metrics import evaluate
+from rgbd_reloc.runtime.eval.metrics import evaluate, frame_status
 from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.map.format import load_map
 
@@ -201,8 +201,13 @@ def test_bench_suite_runs_both_configs(suite, tmp_path, capsys):
     assert t["trusted_full"] == trusted_metrics(run, trusted_q, trusted_q / "trusted.txt")["success_5cm_5deg"]
     q = open_frames(trusted_q)
     results = [json.loads(line) for line in (run / "results.jsonl").read_text().splitlines()]
-    direct = evaluate(results, {f.name: f.pose for f in q if f.index % 2 == 0})
+    gt = {f.name: f.pose for f in q if f.index % 2 == 0}
+    direct = evaluate(results, gt)
     assert t["trusted_full"] == direct["success_5cm_5deg"]
+    # the per-frame status counts the same poses as the metrics
+    status = [frame_status(r, gt[r["name"]]) for r in results if r["name"] in gt]
+    assert status.count("correct") == round(direct["success_5cm_5deg"] * direct["queries"])
+    assert len(status) - status.count("refused") == direct["reported_count"]
 
 
 def test_bench_suite_runs_another_precision_apart(suite, tmp_path, capsys):
