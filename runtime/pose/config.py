@@ -45,8 +45,8 @@ class PoseConfig:
     min_inliers: int = 12                # unique query keypoints among the inliers
     # unique inlier query keypoints / unique matched query keypoints, over every pooled candidate.
     # It measures the descriptor's distinctiveness as much as the pose (the depth check judges the
-    # pose): at 0.10 it refused dozens of correct SuperPoint poses a walk where XFeat never came near
-    # it; at 0.03 and below poses matched at a repeated texture's copy pass. BENCHMARKS.md "Session 16"
+    # pose): at 0.10 it refused correct SuperPoint poses and decided no XFeat answer; a little lower
+    # than this, poses matched at a repeated texture's copy pass (BENCHMARKS.md "Session 16")
     min_inlier_ratio: float = 0.05
     # 2nd principal std of the inlier 3D points (metres at ref_depth: the test scales it with the
     # inliers' own median range, so that a view of a near desk is held to what a view of a wall
