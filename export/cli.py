@@ -3,6 +3,7 @@
 Subcommands (each a function ``export_*(..., out) -> Path`` in its own module, with a thin CLI):
 - ``xfeat``: the XFeat checkpoint -> local-feature model (dynamic H/W, multiples of 32; onnx_export).
 - ``global``: a trained global branch checkpoint (``reloc-train global``) -> global-rgb / -depth.
+- ``global-head``: the NetVLAD head of the XFeat-trunk global-rgb model, on XFeat's descriptors.
 - ``superpoint``: a SuperPoint checkpoint in either public layout -> local-feature model.
 - ``variants``: fp16 and static int8 (QDQ, per-channel) versions of an exported fp32 model.
 - ``manifest``: check models/manifest.json against the files (each export command updates it).
@@ -16,7 +17,7 @@ import sys
 
 from rgbd_reloc.runtime.core.errors import RelocError
 
-from . import export_global, export_superpoint, manifest, quantize
+from . import export_global, export_head, export_superpoint, manifest, quantize
 from .onnx_export import cmd_xfeat
 from .onnx_io import OPSET
 from .paths import default_models_dir, kitchen_frames, xfeat_weights
@@ -35,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frames to measure torch/onnxruntime parity on, recorded in the manifest "
                         "('' to skip)")
     x.set_defaults(func=cmd_xfeat)
-    for mod in (export_global, export_superpoint, quantize, manifest):     # each adds its own subcommand
+    for mod in (export_global, export_head, export_superpoint, quantize, manifest):     # each adds its own subcommand
         mod.add_command(sub)
     return p
 

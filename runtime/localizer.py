@@ -16,8 +16,12 @@ A ``Localizer`` holds no global state; one lock makes ``localize`` safe to call 
 On a machine with two or more cores (``parallel``, the default there) the query's local features
 are extracted in a worker thread while the calling thread runs the global descriptors, retrieval,
 reads the retrieved keyframes' views and prepares their depth for the pose stage (``icp.DepthQuery``),
-and the worker then takes half of each descriptor matching; the networks' runtimes, OpenCV and
-NumPy's products release the GIL while they compute. Results are the same as
+and the worker then takes half of each descriptor matching. With a ``shared`` global RGB descriptor
+(``features.global_shared``: the NetVLAD head on the local network's own descriptor map) there is
+one network pass per frame: the worker hands its outputs over as soon as the network has run and
+goes on to the keypoints, while the calling thread, having made the query's ICP points meanwhile,
+runs the head and the retrieval. The networks' runtimes, OpenCV and NumPy's products release the
+GIL while they compute. Results are the same as
 sequential; the stage timings then overlap, and ``total`` is the wall time. NumPy's BLAS is held to
 one thread during ``localize`` then: its idle threads spin and take the second core from the
 worker (BENCHMARKS.md, "Code choices").
@@ -208,6 +212,8 @@ class Localizer:
         # what runs the ONNX models: the engine of the first of them (None when all are classical)
         models = [getattr(x, "model", None) for x in (extractor, global_rgb, global_depth)]
         self.engine = next((m.engine for m in models if m is not None), None)
+        # the global RGB descriptor reads the local features' network pass (``global_shared``)
+        self.shared = hasattr(global_rgb, "from_dense")
         self._blas = None
         if self.parallel:
             from threadpoolctl import ThreadpoolController
@@ -274,7 +280,7 @@ class Localizer:
         extractor = map_local_extractor(h, max_features=config.max_features, threads=config.threads,
                                         precision=precision, engine=engine)
         g_rgb, g_dep = make_global_descriptors(h["global"]["type"], threads=config.threads, precision=precision,
-                                               engine=engine)
+                                               engine=engine, extractor=extractor)
         check_compatible(h, map_path, extractor.describe(), g_rgb.describe(), g_dep.describe(), precision=precision)
         loc = cls(rmap, extractor, g_rgb, g_dep, replace(config, precision=precision))
         loc.warm_up()
@@ -301,7 +307,7 @@ class Localizer:
         W, H = self.intrinsics.width, self.intrinsics.height
         blank = np.zeros((H, W, 3), np.uint8)
         self.extractor(blank)
-        self.global_rgb(blank)
+        self.global_rgb(blank)          # shared: the network again, then the head
         self.global_depth(np.zeros((H, W), np.float32))
         return (time.perf_counter() - t) * 1e3
 
@@ -356,11 +362,23 @@ class Localizer:
             depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
         return depth if depth.any() else None
 
-    def _timed_features(self, color):
+    def _timed_features(self, color, dense: Future | None = None):
         """The local features of a colour image and the milliseconds they took; None for a blank
-        image (``blank_colour``), which is not matched."""
+        image (``blank_colour``), which is not matched. ``dense`` (a shared global descriptor): the
+        network's outputs are handed over there as soon as they exist, before the keypoints are made
+        from them; None for a blank image, which the network does not see."""
         t = time.perf_counter()
-        feats = None if blank_colour(color) else self.extractor(color)
+        if dense is None:
+            feats = None if blank_colour(color) else self.extractor(color)
+            return feats, (time.perf_counter() - t) * 1e3
+        try:
+            blank = blank_colour(color)
+            outs, rs = (None, None) if blank else self.extractor.dense(color)
+        except BaseException as e:
+            dense.set_exception(e)
+            raise
+        dense.set_result(outs)
+        feats = None if blank else self.extractor.from_dense(outs, rs)
         return feats, (time.perf_counter() - t) * 1e3
 
     def _submit(self, fn, *args):
@@ -380,20 +398,36 @@ class Localizer:
     def query_alpha(self, stats: dict) -> float:
         return auto_alpha(stats, self.calibration) if self.alpha == "auto" else float(self.alpha)
 
-    def retrieve(self, color_bgr, depth_m) -> tuple[np.ndarray, np.ndarray, float, dict, dict]:
-        """Top-k keyframe indices, their fused distances, alpha, the query stats and stage timings."""
+    def retrieve(self, color_bgr, depth_m, dense: Future | None = None) -> tuple[np.ndarray, np.ndarray, float,
+                                                                                  dict, dict]:
+        """Top-k keyframe indices, their fused distances, alpha, the query stats and stage timings.
+        ``dense``: the local network's outputs to come (a shared global RGB descriptor reads them;
+        None: the RGB descriptor runs its own network, or the whole pass runs here); when they are
+        None (a blank colour image, not run through the network) the retrieval is by depth alone."""
         tm = {}
-        t = time.perf_counter()
-        f_rgb = self.global_rgb(color_bgr)
-        tm["global_rgb"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         dep = depth_m if depth_m is not None else np.zeros(color_bgr.shape[:2], np.float32)
         f_dep = self.global_depth(dep)
         tm["global_depth"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
-        stats = query_stats(color_bgr, depth_m)
-        # Without depth the depth branch holds nothing: retrieval is by colour alone, whatever alpha says.
-        a = 1.0 if depth_m is None else self.query_alpha(stats)
+        stats = query_stats(color_bgr, depth_m)        # before the wait below: counted in retrieval
+        t_stats = time.perf_counter() - t
+        t = time.perf_counter()
+        if dense is None:
+            f_rgb = self.global_rgb(color_bgr)
+        else:
+            outs = dense.result()
+            tm["global_rgb_wait"] = (time.perf_counter() - t) * 1e3
+            t = time.perf_counter()
+            f_rgb = None if outs is None else self.global_rgb.from_dense(outs)
+        tm["global_rgb"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter() - t_stats
+        if f_rgb is None:
+            # a blank colour image the shared pass did not run on: retrieval is by depth alone
+            f_rgb, a = np.zeros(self.global_rgb.dim, np.float32), 0.0
+        else:
+            # Without depth the depth branch holds nothing: retrieval is by colour alone, whatever alpha says.
+            a = 1.0 if depth_m is None else self.query_alpha(stats)
         if self.diversity is None:
             dist, idx = self.index.search(f_rgb, f_dep, a, self.topk)
         else:
@@ -411,7 +445,9 @@ class Localizer:
             t_all = time.perf_counter()
             color, intr = self._color_in(color_bgr, intrinsics)
             depth = self._depth_in(depth_m, intrinsics)
-            return self._localize(color, depth, intr, t_all, self._submit(self._timed_features, color), {})
+            dense = Future() if self.shared and self.parallel else None
+            return self._localize(color, depth, intr, t_all, self._submit(self._timed_features, color, dense), {},
+                                  dense)
 
     def localize_frame(self, frame) -> LocalizationResult:
         """``localize`` of a ``frames.Frame`` read from disk, the decode included in the timings
@@ -427,6 +463,7 @@ class Localizer:
                 depth = self._depth_in(depth_m, frame.intrinsics)
                 return self._localize(color, depth, intr, t_all, None, tm0)
             colour: Future = Future()
+            dense = Future() if self.shared else None
 
             def decode_and_extract():
                 try:
@@ -435,45 +472,59 @@ class Localizer:
                     colour.set_exception(e)
                     raise
                 colour.set_result(c)
-                return self._timed_features(c[0])
+                return self._timed_features(c[0], dense)
 
             local = self._submit(decode_and_extract)
             depth = self._depth_in(frame.depth() if frame.depth_path is not None else None, frame.intrinsics)
             color, intr = colour.result()
             tm0 = {"decode": (time.perf_counter() - t_all) * 1e3}
-            return self._localize(color, depth, intr, t_all, local, tm0)
+            return self._localize(color, depth, intr, t_all, local, tm0, dense)
 
-    def _localize(self, color, depth, intr: Intrinsics, t_all: float, local, tm0: dict) -> LocalizationResult:
+    def _localize(self, color, depth, intr: Intrinsics, t_all: float, local, tm0: dict,
+                  dense: Future | None = None) -> LocalizationResult:
         """The stages after the inputs: ``local`` is the worker's features future (None: extract
-        here). Past ``config.budget_ms`` (from ``t_all``) no further stage starts: the frame ends
+        here), ``dense`` the worker's network outputs for a shared global descriptor. Past ``config.budget_ms`` (from ``t_all``) no further stage starts: the frame ends
         not localized with the reason ``budget (...)``."""
         deadline = Deadline(self.config.budget_ms, t_all)
         tm = dict(tm0)
         try:
-            return self._stages(color, depth, intr, t_all, local, tm, deadline)
+            return self._stages(color, depth, intr, t_all, local, tm, deadline, dense)
         except BudgetExceeded as e:
             tm["total"] = (time.perf_counter() - t_all) * 1e3
             return LocalizationResult(ok=False, status="not_localized", reason=str(e), pose=None, confidence=0.0,
                                       inliers=0, retrieved=[], timings=tm, decision={"budget_stage": e.stage})
 
     def _stages(self, color, depth, intr: Intrinsics, t_all: float, local, tm: dict,
-                deadline: Deadline) -> LocalizationResult:
+                deadline: Deadline, dense: Future | None = None) -> LocalizationResult:
+        feats = done = None
+        if self.shared and local is None:
+            # one stage after the other: the one network pass first, for the retrieval and the features
+            dense = Future()
+            feats, tm["local_features"] = self._timed_features(color, dense)
+            done = True
+        conf = self.pose_config
+        query_depth = None
+        if local is not None and depth is not None:
+            # while the worker runs the network: the query's points (they need no candidate)
+            t = time.perf_counter()
+            query_depth = DepthQuery(depth, intr, (), conf.icp).prepare(conf.icp.strides)
+            tm["pose_prep"] = (time.perf_counter() - t) * 1e3
         deadline.check("retrieval")
-        idx, dist, a, stats, tm_r = self.retrieve(color, depth)
+        idx, dist, a, stats, tm_r = self.retrieve(color, depth, dense)
         tm.update(tm_r)
         deadline.check("the keyframe views")
         t = time.perf_counter()
         views = [self.view(i) for i in idx]
         tm["views"] = (time.perf_counter() - t) * 1e3
         scene = None
-        conf = self.pose_config
-        if local is not None and depth is not None:
-            # while the worker extracts features: the candidates' ICP targets, the query's points
+        if query_depth is not None:
+            # while the worker extracts features: the candidates' ICP targets
             t = time.perf_counter()
-            scene = DepthQuery(depth, intr, views, conf.icp).prepare(conf.icp.strides)
-            tm["pose_prep"] = (time.perf_counter() - t) * 1e3
+            scene = query_depth.against(views).prepare()
+            tm["pose_prep"] += (time.perf_counter() - t) * 1e3
         if local is None:
-            feats, tm["local_features"] = self._timed_features(color)
+            if not done:
+                feats, tm["local_features"] = self._timed_features(color)
         else:
             t = time.perf_counter()
             feats, tm["local_features"] = local.result()

@@ -152,7 +152,7 @@ def memory_breakdown(queries: str, map_path: str, precision: str | None = None, 
     h = read_header(map_path)
     kw = {} if precision is None else {"precision": precision}
     extractor = L.map_local_extractor(h, threads=threads, **kw)
-    g_rgb, g_dep = L.make_global_descriptors(h["global"]["type"], threads=threads, **kw)
+    g_rgb, g_dep = L.make_global_descriptors(h["global"]["type"], threads=threads, extractor=extractor, **kw)
     stages.append(("3 ONNX sessions", rss_mib()))
     dropped = drop_page_cache(map_path) if cold else False
     t = time.perf_counter()

@@ -124,28 +124,31 @@ def check_alpha(text: str) -> str:
     return text
 
 
-def run_dir_name(config: str, alpha, precision: str | None = None, features: str | None = None) -> str:
-    """A run's folder: the configuration and alpha, the models' precision unless fp32 and the
-    local features unless the default (the folders of runs before there was a choice), so that a
-    rerun resumes only its own kind of run."""
+def run_dir_name(config: str, alpha, precision: str | None = None, features: str | None = None,
+                 global_desc: str | None = None) -> str:
+    """A run's folder: the configuration and alpha, the models' precision unless fp32, the local
+    features and the global descriptors unless the defaults (the folders of runs before there was a
+    choice), so that a rerun resumes only its own kind of run."""
     return (f"{config}-alpha-{alpha}" + ("" if (precision or "fp32") == "fp32" else f"-{precision}")
-            + ("" if features is None else f"-{features}"))
+            + ("" if features is None else f"-{features}") + ("" if global_desc is None else f"-{global_desc}"))
 
 
 def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"), alpha="auto",
               cache_dir=None, threads: int | None = None, limit: int | None = None, log=None,
-              precision: str | None = None, features: str | None = None) -> list[dict]:
+              precision: str | None = None, features: str | None = None,
+              global_desc: str | None = None) -> list[dict]:
     """Run each configuration on each protocol; one row per (protocol, configuration).
 
     ``precision``: the ONNX model variants the maps are built with and the queries run by (None:
     fp32), so that two variants are compared on the same frames. ``features``: the local backend
     the maps are built with (None: the default, ``default_features``); the queries use the map's.
+    ``global_desc``: the maps' global descriptors (None: ``default_global``).
 
     A protocol that cannot run (a missing folder, a map that cannot be built) gives rows with its
     ``error`` and the suite goes on with the next.
     """
     log = emitter(log, "bench")
-    from ..features.factory import default_features
+    from ..features.factory import default_features, default_global
     from ..mapping.cache import default_cache_dir, resolve_map
     from ..runner import run_queries
     cache = Path(cache_dir) if cache_dir else default_cache_dir()
@@ -153,16 +156,17 @@ def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"
     rows = []
     for p in protocols:
         try:
-            mpath = resolve_map(p.map, features, None, cache, threads=threads, log=log, precision=precision)
+            mpath = resolve_map(p.map, features, global_desc, cache, threads=threads, log=log, precision=precision)
         except (RelocError, OSError) as e:
             log(f"{p.name}: {e}")
             rows += [{"protocol": p.name, "config": c, "error": str(e)} for c in configs]
             continue
         for c in configs:
-            run = out / p.name / run_dir_name(c, alpha, precision, features)
+            run = out / p.name / run_dir_name(c, alpha, precision, features, global_desc)
             log(f"{p.name}: {c} (alpha {alpha}) -> {run}")
             row = {"protocol": p.name, "config": c, "alpha": alpha, "models": precision or "fp32",
                    "features": features or default_features(),
+                   "global": global_desc or default_global(),
                    "map": str(p.map), "query": str(p.query), "out": str(run)}
             try:
                 s = run_queries(p.query, mpath, run, alpha=alpha, pose=c, cache_dir=cache, threads=threads,

@@ -31,7 +31,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from ..core.choices import LOCAL_FEATURES, PRECISIONS
+from ..core.choices import GLOBAL_KINDS, LOCAL_FEATURES, PRECISIONS
 from ..core.errors import FrameError, InputError
 from .options import cache_options, run_cli, threads_options
 
@@ -132,15 +132,18 @@ def cmd_suite(a) -> int:
         raise InputError(f"protocol names must be distinct, got {', '.join(names)}")
     out = Path(a.out) if a.out else (Path(a.suite) / "runs" if a.suite else Path("reloc-bench-suite"))
     rows = run_suite(protocols, out, configs=configs, alpha=a.alpha, cache_dir=a.cache_dir, threads=a.threads,
-                     limit=a.limit, log=log, precision=a.precision, features=a.features)
+                     limit=a.limit, log=log, precision=a.precision, features=a.features,
+                     global_desc=a.global_desc)
     cpu = cpu_model()
     print(f"CPU: {cpu}")
-    print(f"alpha {a.alpha}; models {a.precision}; local features {a.features or 'default'}; runs in {out}")
+    print(f"alpha {a.alpha}; models {a.precision}; local features {a.features or 'default'}; global "
+          f"{a.global_desc or 'default'}; runs in {out}")
     print()
     print(suite_table(rows, configs))
     if a.json:
         Path(a.json).write_text(json.dumps({"cpu": cpu, "alpha": a.alpha, "precision": a.precision,
-                                            "features": a.features, "configs": configs,
+                                            "features": a.features, "global": a.global_desc,
+                                            "configs": configs,
                                             "suite": rows},
                                            indent=1, default=float) + "\n")
     return 1 if any("error" in r for r in rows) else 0
@@ -237,6 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=LOCAL_FEATURES, default=None,
                    help="local features the maps are built with (default: xfeat when installed, else sift); "
                         "runs with a named backend go to folders named with it")
+    p.add_argument("--global", dest="global_desc", choices=GLOBAL_KINDS, default=None,
+                   help="global descriptors the maps are built with (default: hybrid; see reloc-map build "
+                        "--global); runs with a named one go to folders named with it")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     p.set_defaults(fn=cmd_suite)
     return ap

@@ -1,6 +1,6 @@
 """reloc-map: build a relocalization map from posed RGB-D frames, and describe one.
 
-  reloc-map build FRAMES --out MAP [--features xfeat|superpoint|sift|asift|orb] [--global thumbnail|netvlad]
+  reloc-map build FRAMES --out MAP [--features xfeat|superpoint|sift|asift|orb] [--global shared|hybrid|netvlad|thumbnail]
                                    [--keyframe-motion METRES,DEGREES] [--max-features N]
                                    [--precision fp32|fp16|int8] [--local-side auto|full|PIXELS]
                                    [--from-colmap MODEL_DIR]

@@ -46,7 +46,9 @@ def models_options(precision_default: str | None = None) -> argparse.ArgumentPar
                         "when its model is installed, else sift)")
     p.add_argument("--global", dest="global_desc", choices=GLOBAL_KINDS, default=None,
                    help="global descriptors when a map is built from frames: hybrid (NetVLAD RGB + depth "
-                        "thumbnail; default when the ONNX RGB branch is installed), netvlad, thumbnail")
+                        "thumbnail; default when the ONNX RGB branch is installed), shared (as hybrid, the RGB "
+                        "branch's head on XFeat's own pass: one network per frame, faster on one core), "
+                        "netvlad, thumbnail")
     p.add_argument("--precision", choices=PRECISIONS, default=precision_default,
                    help="ONNX model variants (models/<stem>.<precision>.onnx); a map's must match (default: "
                         + (precision_default or "the map's; fp32 when a map is built from frames") + ")")

@@ -24,7 +24,7 @@ OPENCV_FEATURES = ("sift", "asift", "orb")
 LocalFeatures = Literal["xfeat", "superpoint", "sift", "asift", "orb"]
 LOCAL_FEATURES: tuple[str, ...] = ONNX_FEATURES + OPENCV_FEATURES
 
-GlobalKind = Literal["thumbnail", "netvlad", "hybrid"]
+GlobalKind = Literal["thumbnail", "netvlad", "hybrid", "shared"]
 GLOBAL_KINDS: tuple[str, ...] = get_args(GlobalKind)
 
 # Pose refinement after RANSAC ("" for none).

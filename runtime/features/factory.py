@@ -68,11 +68,19 @@ def map_local_extractor(header: dict, max_features: int | None = None, threads: 
 
 
 def make_global_descriptors(kind: str = "thumbnail", threads: int | None = None, precision: str = "fp32",
-                            engine: str = "auto"):
+                            engine: str = "auto", extractor=None):
     """The (rgb, depth) global descriptor pair: ``thumbnail`` (classical), ``netvlad`` (ONNX models/,
-    the ``precision`` variant: fp32, fp16 or int8, run by ``engine``; ``thumbnail`` ignores both), or
-    ``hybrid``: the NetVLAD RGB branch with the classical depth thumbnail (BENCHMARKS.md)."""
+    the ``precision`` variant: fp32, fp16 or int8, run by ``engine``; ``thumbnail`` ignores both),
+    ``hybrid``: the NetVLAD RGB branch with the classical depth thumbnail (BENCHMARKS.md), or
+    ``shared``: as ``hybrid``, the RGB branch's NetVLAD head run on the descriptor map of the local
+    ``extractor``'s own pass (XFeat; ``global_shared``), one network pass per frame."""
     _check_precision(precision)
+    if kind == "shared":
+        from .global_shared import SharedGlobalRGB
+        from .thumbnail import ThumbnailDepth
+        if extractor is None:
+            raise InputError("global shared reads the local features' network pass: give the extractor")
+        return SharedGlobalRGB(extractor, threads=threads, engine=engine), ThumbnailDepth()
     if kind == "thumbnail":
         from .thumbnail import ThumbnailDepth, ThumbnailRGB
         return ThumbnailRGB(), ThumbnailDepth()
@@ -95,7 +103,10 @@ def default_global() -> str:
     """``hybrid`` (NetVLAD RGB + depth thumbnail) when the ONNX RGB branch is installed, else ``thumbnail``.
 
     It is chosen over ``netvlad`` (both branches learned) because the learned depth branch loses
-    where retrieval rests on depth alone (-nocolor); the comparison is in BENCHMARKS.md."""
+    where retrieval rests on depth alone (-nocolor), and over ``shared`` (its RGB head on XFeat's own
+    pass) because on two cores the separate RGB network runs beside XFeat at no latency while the
+    shared head waits for it, and at 640 pixels it retrieves worse on fast walks; one core gains from
+    ``shared``. The comparisons are in BENCHMARKS.md ("Session 17" for ``shared``)."""
     from ..inference.onnx_model import default_model_path
     try:
         default_model_path("global-rgb")

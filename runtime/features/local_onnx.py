@@ -124,7 +124,10 @@ class OnnxLocalExtractor:
         return self.model.run(x), rs
 
     def __call__(self, color_bgr: np.ndarray) -> Features:
-        outs, rs = self.dense(color_bgr)
+        return self.from_dense(*self.dense(color_bgr))
+
+    def from_dense(self, outs: dict, rs) -> Features:
+        """The features from ``dense``'s outputs (which a shared global head may read too)."""
         # the runtimes hand over arrays of their own: no copies here
         heat = np.asarray(outs[self.out_heat][0, 0], np.float32)
         desc = np.asarray(outs[self.out_desc][0], np.float32)

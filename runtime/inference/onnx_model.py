@@ -27,7 +27,7 @@ from ..core.errors import ModelError
 PREFIX = "rgbd_reloc."
 
 
-KINDS = ("local", "global-rgb", "global-depth")
+KINDS = ("local", "global-rgb", "global-depth", "global-rgb-head")
 
 
 REQUIRED = ("kind", "name", "input", "size_rule", "outputs")
@@ -64,7 +64,7 @@ def _cpu_has_bf16() -> bool:
 
 # Default file of each kind in models/; precision variants are <stem>.<precision>.onnx.
 DEFAULT_FILES = {"local": "xfeat", "xfeat": "xfeat", "global-rgb": "global-rgb",
-                 "global-depth": "global-depth", "superpoint": "superpoint"}
+                 "global-depth": "global-depth", "superpoint": "superpoint", "global-rgb-head": "global-rgb-head"}
 
 
 def models_dir() -> Path:

@@ -44,14 +44,22 @@ def select_keyframes(poses: list[np.ndarray], motion_m: float | None, motion_deg
 
 
 class _LocalLists:
-    """One extractor's local features of every keyframe, lifted to world points, as map arrays."""
+    """One extractor's local features of every keyframe, lifted to world points, as map arrays;
+    with a ``shared`` global head (``global_shared``), the keyframes' global RGB descriptors from the
+    same network pass too (``global_rgb``)."""
 
-    def __init__(self, extractor, intr):
-        self.extractor, self.intr = extractor, intr
+    def __init__(self, extractor, intr, shared=None):
+        self.extractor, self.intr, self.shared = extractor, intr, shared
         self.kp, self.desc, self.scores, self.pts, self.valid, self.offsets = [], [], [], [], [], [0]
+        self.global_rgb = []
 
     def add(self, color, depth, T) -> None:
-        feats = self.extractor(color)
+        if self.shared is None:
+            feats = self.extractor(color)
+        else:
+            outs, rs = self.extractor.dense(color)
+            feats = self.extractor.from_dense(outs, rs)
+            self.global_rgb.append(self.shared.from_dense(outs))
         pts_c, valid = lift_keypoints(feats.keypoints, depth, self.intr)
         self.kp.append(feats.keypoints.astype(np.float32))
         self.desc.append(feats.descriptors)
@@ -89,7 +97,8 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
     """Build a map folder from a frame directory (or an open FrameSource) with camera-to-world poses.
 
     ``features`` names the local backend (xfeat, superpoint, sift, asift, orb), ``global_desc`` the
-    global descriptors (``thumbnail`` or ``netvlad``: the ONNX models in models/), ``precision``
+    global descriptors (``thumbnail``, ``netvlad``, ``hybrid`` or ``shared``: ``features.factory.
+    make_global_descriptors``; ``shared`` reads each keyframe's XFeat pass), ``precision``
     which of the shipped ONNX variants they use (fp32, fp16, int8; recorded in the header). With
     ``calibrate``, ``calib_frames`` keyframes (seeded choice) are degraded (``retrieval.degraded_copies``)
     to fit the auto-alpha table stored in the header. ``max_side``: the longer side in pixels the
@@ -131,13 +140,18 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
                                      max_side=fixed)
     small = (make_local_extractor(features, max_features=max_features, threads=threads, precision=precision,
                                   max_side=trial) if trial else None)
-    g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads, precision=precision)
+    g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads, precision=precision, extractor=extractor)
+    # ``shared``: each extractor's own pass makes the keyframes' RGB descriptors (the map keeps those
+    # of the resolution it chooses)
+    shared = global_desc == "shared"
+    g_small = (make_global_descriptors(global_desc, threads=threads, precision=precision, extractor=small)[0]
+               if shared and small is not None else None)
     sw, sh = SMALL_W, SMALL_H
     small_intr = intr.scaled(sw, sh)
     lists = {k: [] for k in ("names", "timestamps", "T_wc", "global_rgb", "global_depth", "depth_small",
                              "color_small")}
-    local = _LocalLists(extractor, intr)
-    local_small = _LocalLists(small, intr) if small is not None else None
+    local = _LocalLists(extractor, intr, g_rgb if shared else None)
+    local_small = _LocalLists(small, intr, g_small) if small is not None else None
     valid_share = []
     median_depth = []
     t0 = time.perf_counter()
@@ -151,7 +165,8 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         lists["names"].append(fr.name)
         lists["timestamps"].append(fr.timestamp)
         lists["T_wc"].append(T)
-        lists["global_rgb"].append(g_rgb(color))
+        if not shared:
+            lists["global_rgb"].append(g_rgb(color))
         lists["global_depth"].append(g_dep(depth))
         lists["depth_small"].append(to_mm(small_depth(depth, sw, sh)))
         lists["color_small"].append(cv2.resize(color, (sw, sh), interpolation=cv2.INTER_AREA))
@@ -163,7 +178,7 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         "names": np.array(lists["names"], dtype="<U128"),
         "timestamps": np.array(lists["timestamps"], np.float64),
         "T_wc": np.stack(lists["T_wc"]),
-        "global_rgb": np.stack(lists["global_rgb"]).astype(np.float32),
+        "global_rgb": np.stack(local.global_rgb if shared else lists["global_rgb"]).astype(np.float32),
         "global_depth": np.stack(lists["global_depth"]).astype(np.float32),
         "depth_small": np.stack(lists["depth_small"]),
         "color_small": np.stack(lists["color_small"]),
@@ -181,6 +196,9 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
                                   median or ref, small.max_side, seed=seed, progress=progress)
         if side_choice["max_side"] is not None:
             local, extractor = local_small, small
+            if shared:
+                g_rgb = g_small
+                arrays["global_rgb"] = np.stack(local.global_rgb).astype(np.float32)
         at = f"{side_choice['max_side']} px" if side_choice["max_side"] else "the frames' own size"
         why = side_choice.get("reason") or (
             f"correct held-out poses {side_choice['correct_full']} at the frames' size, "

@@ -39,11 +39,13 @@ def _models_tag(features: str, global_desc: str, precision: str = "fp32") -> str
     with, so that a cached map is rebuilt, not refused, after the models change."""
     from ..inference.onnx_model import default_model_path, sha256_file
     kinds = ([features] if features in ("xfeat", "superpoint") else []) + \
-        {"netvlad": ["global-rgb", "global-depth"], "hybrid": ["global-rgb"]}.get(global_desc, [])
+        {"netvlad": ["global-rgb", "global-depth"], "hybrid": ["global-rgb"],
+         "shared": ["global-rgb-head"]}.get(global_desc, [])
     h = hashlib.sha256()
     for kind in kinds:
         try:
-            h.update(sha256_file(default_model_path(kind, precision)).encode())
+            # the global head is fp32 at every precision (it reads the local model's float output)
+            h.update(sha256_file(default_model_path(kind, "fp32" if kind == "global-rgb-head" else precision)).encode())
         except (FileNotFoundError, ValueError):
             h.update(b"missing")
     return h.hexdigest()[:8]

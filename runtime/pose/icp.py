@@ -311,6 +311,13 @@ class DepthQuery:
         sub.max_range, sub._points = self.max_range, self._points
         return sub
 
+    def against(self, candidates) -> "DepthQuery":
+        """The same query against ``candidates`` (its points, made or to be made, shared): the
+        points need no candidate, so they can be made before the retrieval has chosen any."""
+        other = DepthQuery(self.depth, self.intrinsics, candidates)
+        other.max_range, other._points = self.max_range, self._points
+        return other
+
     def prepare(self, strides=()) -> "DepthQuery":
         """Build the targets and the query's points at these strides now (e.g. while another
         thread extracts features); returns self."""
