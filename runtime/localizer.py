@@ -212,8 +212,13 @@ class Localizer:
         # what runs the ONNX models: the engine of the first of them (None when all are classical)
         models = [getattr(x, "model", None) for x in (extractor, global_rgb, global_depth)]
         self.engine = next((m.engine for m in models if m is not None), None)
-        # the global RGB descriptor reads the local features' network pass (``global_shared``)
+        # the global RGB descriptor reads the local features' network pass (``global_shared``): the
+        # same network at the same resolution, or its descriptors would not be the map's
         self.shared = hasattr(global_rgb, "from_dense")
+        if self.shared and any(getattr(global_rgb.extractor, k, None) != getattr(extractor, k, None)
+                               for k in ("name", "max_side", "out_desc")):
+            raise MismatchError("the shared global RGB descriptor reads another local extractor than the "
+                                "localizer's (a different network or resolution); make it from this one")
         self._blas = None
         if self.parallel:
             from threadpoolctl import ThreadpoolController
@@ -483,8 +488,9 @@ class Localizer:
     def _localize(self, color, depth, intr: Intrinsics, t_all: float, local, tm0: dict,
                   dense: Future | None = None) -> LocalizationResult:
         """The stages after the inputs: ``local`` is the worker's features future (None: extract
-        here), ``dense`` the worker's network outputs for a shared global descriptor. Past ``config.budget_ms`` (from ``t_all``) no further stage starts: the frame ends
-        not localized with the reason ``budget (...)``."""
+        here), ``dense`` the worker's network outputs for a shared global descriptor. Past
+        ``config.budget_ms`` (from ``t_all``) no further stage starts: the frame ends not localized
+        with the reason ``budget (...)``."""
         deadline = Deadline(self.config.budget_ms, t_all)
         tm = dict(tm0)
         try:

@@ -25,8 +25,8 @@ import numpy as np
 
 from ..core.log import emitter
 
-STAGE_ORDER = ("decode", "global_rgb", "global_depth", "retrieval", "local_features", "views", "pose_prep",
-               "local_features_wait", "pose", "total")
+STAGE_ORDER = ("decode", "global_rgb_wait", "global_rgb", "global_depth", "retrieval", "local_features", "views",
+               "pose_prep", "local_features_wait", "pose", "total")
 
 
 def rss_mib() -> dict:
@@ -117,8 +117,8 @@ def run_one(queries: str, map_path: str, config: dict, limit: int, warmup: int =
     size = map_disk_bytes(map_path)
     rss_end = rss_mib()
     loc.close()
-    return {"features": loc.extractor.name, "threads": threads, "alpha": conf.alpha, "topk": conf.topk,
-            "precision": loc.map.header.get("precision", "fp32"), "engine": loc.engine, "parallel": loc.parallel,
+    return {"features": loc.extractor.name, "global": loc.map.header["global"]["type"], "threads": threads,
+            "alpha": conf.alpha, "topk": conf.topk, "precision": loc.map.header.get("precision", "fp32"), "engine": loc.engine, "parallel": loc.parallel,
             "queries": len(frames), "localized": ok, "map_keyframes": K,
             "map_load_ms": round(map_load_ms, 1), "localizer_load_ms": round(load_ms, 1),
             "map_load_ms_per_1000_keyframes": round(map_load_ms * 1000.0 / max(K, 1), 1),
@@ -223,14 +223,15 @@ def _merge_rounds(parts: list[dict]) -> dict:
 def run_configs(queries, map_for: dict, configs: list[dict], limit: int = 100, log=None,
                 rounds: int = 1) -> list[dict]:
     """Run each configuration in child processes, ``rounds`` times interleaved (module doc);
-    ``map_for[(features, precision)]`` (or ``map_for[features]``) is the map folder to use."""
+    ``map_for[(features, precision, global)]`` (or ``map_for[(features, precision)]``, or
+    ``map_for[features]``) is the map folder to use."""
     log = emitter(log, "bench")
     rounds = max(int(rounds), 1)
     parts: list[list[dict]] = [[] for _ in configs]
     for rnd in range(rounds):
         for i, c in enumerate(configs):
             key = (c["features"], c.get("precision") or "fp32")
-            mp = map_for[key] if key in map_for else map_for[c["features"]]
+            mp = map_for.get((*key, c.get("global")), map_for.get(key, map_for.get(c["features"])))
             spec = {"queries": str(queries), "map_path": str(mp), "limit": limit, "part": rnd, "parts": rounds,
                     "config": {k: c[k] for k in CONFIG_FIELDS if c.get(k) is not None}}
             env = dict(os.environ)
@@ -259,13 +260,13 @@ def stage_table(rows: list[dict]) -> str:
     frame as median / mean / p90 / max, and the ratio to the first."""
     from ..core.cpu import cpu_model
     stages = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in rows)]
-    head = (["features", "engine", "precision", "threads", "parallel"] + stages + ["total median / mean / p90 / max"]
+    head = (["features", "global", "engine", "precision", "threads", "parallel"] + stages + ["total median / mean / p90 / max"]
             + ["q/s", "x first", "peak RSS MiB", "keyframes", "map MB /1k kf", "map load ms /1k kf", "localized"])
     out = [f"CPU: {cpu_model()}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = rows[0]["stages_ms"]["total"]["median"] if rows else 1.0
     for r in rows:
         st = r["stages_ms"]
-        cells = [r["features"], r.get("engine", "onnxruntime"), r.get("precision", "fp32"), str(r["threads"] or "all"),
+        cells = [r["features"], r.get("global", ""), r.get("engine", "onnxruntime"), r.get("precision", "fp32"), str(r["threads"] or "all"),
                  "yes" if r.get("parallel") else "no"]
         cells += [f"{st[s]['median']} ({st[s]['p90']})" if s in st else "" for s in stages]
         t = st["total"]

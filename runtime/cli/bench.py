@@ -69,17 +69,21 @@ def cmd_latency(a) -> int:
     engines = a.engine.split(",")
     precisions = a.precision.split(",")
     log = lambda s: print(s, file=sys.stderr)  # noqa: E731
-    # one map per (features, precision): a frame directory is built and cached once per pair
-    map_for = {(f, p): resolve_map(a.map, f, a.global_desc, Path(a.cache or default_cache_dir()), log=log,
-                                   precision=p) for f in feats for p in precisions}
+    gds = a.global_desc.split(",") if a.global_desc else [None]
+    bad = [g for g in gds if g is not None and g not in GLOBAL_KINDS]
+    if bad:
+        raise InputError(f"--global-desc takes {', '.join(GLOBAL_KINDS)} (comma-separated), got {', '.join(bad)}")
+    # one map per (features, precision, global): a frame directory is built and cached once for each
+    map_for = {(f, p, g): resolve_map(a.map, f, g, Path(a.cache or default_cache_dir()), log=log, precision=p)
+               for f in feats for p in precisions for g in gds}
     modes = {"auto": None, "1": True, "on": True, "0": False, "off": False}
     bad = [v for v in a.parallel.split(",") if v not in modes]
     if bad:
         raise InputError(f"--parallel takes auto, on, off (comma-separated), got {', '.join(bad)}")
     parallel = [modes[v] for v in a.parallel.split(",")]
     configs = [{"features": f, "threads": t, "alpha": a.alpha, "topk": a.topk, "engine": e, "precision": p,
-                "parallel": par}
-               for f in feats for p in precisions for e in engines for t in threads for par in parallel]
+                "parallel": par, "global": g}
+               for f in feats for p in precisions for g in gds for e in engines for t in threads for par in parallel]
     rows = run_configs(a.queries, map_for, configs, limit=a.limit, log=log, rounds=a.rounds)
     print(stage_table(rows))
     if a.json:
@@ -190,7 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=3,
                    help="interleaved rounds: each configuration takes every ROUNDS-th query in each round, so that "
                         "a change of machine speed during the run hits every configuration alike (default 3)")
-    p.add_argument("--global-desc", default=None, help="global descriptor kind for maps built here")
+    p.add_argument("--global-desc", default=None,
+                   help="global descriptor kinds for maps built here, comma-separated (e.g. hybrid,shared; "
+                        "default: reloc-map build's)")
     p.add_argument("--cache", default=None, help="map cache folder (default as reloc-run)")
     p.add_argument("--json", default=None)
     p.add_argument("--plot", default=None, help="write a PNG bar chart of the stage medians here")

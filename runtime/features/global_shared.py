@@ -29,8 +29,9 @@ class SharedGlobalRGB:
             raise ModelError(f"{self.model.path}: a {self.model.kind} model, not a global-rgb head")
         of = self.model.meta["input"].get("of", {})
         if getattr(extractor, "name", None) != of.get("model") or not hasattr(extractor, "dense"):
-            raise ModelError(f"{self.model.path}: the head reads the descriptors of {of.get('model')!r}; the local "
-                             f"features are {getattr(extractor, 'name', None)!r} (use global hybrid with them)")
+            raise ModelError(f"{self.model.path}: the head reads the descriptors of {of.get('model')!r}; the "
+                             f"local features are {getattr(extractor, 'name', None)!r} (build the map with "
+                             "--global hybrid)")
         self.extractor = extractor
         self.out_name = self.model.meta["outputs"]["descriptor"]["name"]
         self.dim = int(self.model.meta["outputs"]["descriptor"]["dim"])

@@ -45,7 +45,8 @@ def _models_tag(features: str, global_desc: str, precision: str = "fp32") -> str
     for kind in kinds:
         try:
             # the global head is fp32 at every precision (it reads the local model's float output)
-            h.update(sha256_file(default_model_path(kind, "fp32" if kind == "global-rgb-head" else precision)).encode())
+            prec = "fp32" if kind == "global-rgb-head" else precision
+            h.update(sha256_file(default_model_path(kind, prec)).encode())
         except (FileNotFoundError, ValueError):
             h.update(b"missing")
     return h.hexdigest()[:8]

@@ -41,4 +41,5 @@ def test_latency_rows_for_each_engine(tmp_path, capsys):
     img = cv2.imread(str(tmp_path / "lat.png"))
     assert img is not None and img.shape[1] >= 820 and (img < 250).any()   # a picture with bars
     table = capsys.readouterr().out
-    assert "| xfeat | onnxruntime | fp32 | 1 | no |" in table and "| xfeat | openvino | fp32 | 1 | yes |" in table
+    assert "| xfeat | hybrid | onnxruntime | fp32 | 1 | no |" in table
+    assert "| xfeat | hybrid | openvino | fp32 | 1 | yes |" in table

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from rgbd_reloc.runtime.core.errors import ModelError
+from rgbd_reloc.runtime.core.errors import MismatchError, ModelError
 from rgbd_reloc.runtime.features.factory import make_global_descriptors, make_local_extractor
 from rgbd_reloc.runtime.features.global_onnx import OnnxGlobalDescriptor
 from rgbd_reloc.runtime.features.global_shared import SharedGlobalRGB
@@ -89,6 +89,10 @@ def test_a_shared_map_localizes_with_one_network_pass_per_frame(kitchen_dir, sha
         assert "global_rgb_wait" in res.timings or not parallel
         poses[i] = res.pose
     assert len(calls) == 3
+    # a head over another resolution's pass than the localizer's features is refused
+    other_side = make_local_extractor("xfeat", threads=1, max_side=320)
+    with pytest.raises(MismatchError, match="another local extractor"):
+        Localizer(loc.map, loc.extractor, SharedGlobalRGB(other_side, threads=1), loc.global_depth)
     # the same poses whichever way the stages run
     other = Localizer.from_map(shared_map, alpha="auto", topk=3, parallel=not parallel)
     for i, T in poses.items():
