@@ -65,9 +65,11 @@ def parity(head_path, global_path, local_path, images: list[np.ndarray]) -> floa
     return worst
 
 
-def export_global_head(global_path, local_path, out, images: list[np.ndarray], opset: int = OPSET) -> Path:
+def export_global_head(global_path, local_path, out, images: list[np.ndarray],
+                       opset: int = OPSET) -> tuple[Path, float]:
     """The head of ``global_path`` (an XFeat-trunk global-rgb model) for the descriptors of
-    ``local_path`` (the XFeat local model whose trunk it was trained on) -> ``out``."""
+    ``local_path`` (the XFeat local model whose trunk it was trained on) -> ``out``, and its worst
+    ``parity`` on ``images``."""
     from rgbd_reloc.runtime.inference.onnx_model import OnnxModel
     g, loc = OnnxModel(global_path), OnnxModel(local_path)
     if g.kind != "global-rgb" or (g.meta.get("conf") or {}).get("backbone") != "xfeat":
@@ -94,7 +96,7 @@ def export_global_head(global_path, local_path, out, images: list[np.ndarray], o
         out.unlink()
         raise ValueError(f"{global_path}: the exported head gives cosine {worst:.6f} < {PARITY_COS} against the "
                          "global model at its own input size: the head was not read right")
-    return out
+    return out, worst
 
 
 def _parity_images(frames: str | None, n: int = 8) -> list[np.ndarray]:
@@ -110,8 +112,7 @@ def _parity_images(frames: str | None, n: int = 8) -> list[np.ndarray]:
 def _cmd(args) -> int:
     from .manifest import update_manifest
     images = _parity_images(args.parity_frames or None)
-    out = export_global_head(args.global_model, args.local_model, args.out, images, opset=args.opset)
-    worst = parity(out, args.global_model, args.local_model, images)
+    out, worst = export_global_head(args.global_model, args.local_model, args.out, images, opset=args.opset)
     update_manifest(out, command=f"reloc-export global-head --global-model {Path(args.global_model).name} "
                                  f"--local-model {Path(args.local_model).name}",
                     derived_from=Path(args.global_model).name, licence="Apache-2.0 (rgbd-reloc)",

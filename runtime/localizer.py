@@ -415,8 +415,8 @@ class Localizer:
         f_dep = self.global_depth(dep)
         tm["global_depth"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
-        stats = query_stats(color_bgr, depth_m)        # before the wait below: counted in retrieval
-        t_stats = time.perf_counter() - t
+        stats = query_stats(color_bgr, depth_m)        # before the wait below; counted in retrieval
+        stats_ms = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         if dense is None:
             f_rgb = self.global_rgb(color_bgr)
@@ -426,7 +426,7 @@ class Localizer:
             t = time.perf_counter()
             f_rgb = None if outs is None else self.global_rgb.from_dense(outs)
         tm["global_rgb"] = (time.perf_counter() - t) * 1e3
-        t = time.perf_counter() - t_stats
+        t = time.perf_counter()
         if f_rgb is None:
             # a blank colour image the shared pass did not run on: retrieval is by depth alone
             f_rgb, a = np.zeros(self.global_rgb.dim, np.float32), 0.0
@@ -441,7 +441,7 @@ class Localizer:
             keep = topk_diverse(idx, self.topk, self._poses, *self.diversity)
             where = {int(j): i for i, j in enumerate(idx)}
             dist, idx = dist[[where[int(j)] for j in keep]], keep
-        tm["retrieval"] = (time.perf_counter() - t) * 1e3
+        tm["retrieval"] = stats_ms + (time.perf_counter() - t) * 1e3
         return idx, dist, a, stats, tm
 
     def localize(self, color_bgr: np.ndarray, depth_m: np.ndarray | None, intrinsics: Intrinsics) -> LocalizationResult:
@@ -502,12 +502,11 @@ class Localizer:
 
     def _stages(self, color, depth, intr: Intrinsics, t_all: float, local, tm: dict,
                 deadline: Deadline, dense: Future | None = None) -> LocalizationResult:
-        feats = done = None
-        if self.shared and local is None:
+        first = self.shared and local is None
+        if first:
             # one stage after the other: the one network pass first, for the retrieval and the features
             dense = Future()
             feats, tm["local_features"] = self._timed_features(color, dense)
-            done = True
         conf = self.pose_config
         query_depth = None
         if local is not None and depth is not None:
@@ -529,7 +528,7 @@ class Localizer:
             scene = query_depth.against(views).prepare()
             tm["pose_prep"] += (time.perf_counter() - t) * 1e3
         if local is None:
-            if not done:
+            if not first:
                 feats, tm["local_features"] = self._timed_features(color)
         else:
             t = time.perf_counter()

@@ -118,7 +118,8 @@ def run_one(queries: str, map_path: str, config: dict, limit: int, warmup: int =
     rss_end = rss_mib()
     loc.close()
     return {"features": loc.extractor.name, "global": loc.map.header["global"]["type"], "threads": threads,
-            "alpha": conf.alpha, "topk": conf.topk, "precision": loc.map.header.get("precision", "fp32"), "engine": loc.engine, "parallel": loc.parallel,
+            "alpha": conf.alpha, "topk": conf.topk, "precision": loc.map.header.get("precision", "fp32"),
+            "engine": loc.engine, "parallel": loc.parallel,
             "queries": len(frames), "localized": ok, "map_keyframes": K,
             "map_load_ms": round(map_load_ms, 1), "localizer_load_ms": round(load_ms, 1),
             "map_load_ms_per_1000_keyframes": round(map_load_ms * 1000.0 / max(K, 1), 1),
@@ -260,14 +261,15 @@ def stage_table(rows: list[dict]) -> str:
     frame as median / mean / p90 / max, and the ratio to the first."""
     from ..core.cpu import cpu_model
     stages = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in rows)]
-    head = (["features", "global", "engine", "precision", "threads", "parallel"] + stages + ["total median / mean / p90 / max"]
+    head = (["features", "global", "engine", "precision", "threads", "parallel"] + stages
+            + ["total median / mean / p90 / max"]
             + ["q/s", "x first", "peak RSS MiB", "keyframes", "map MB /1k kf", "map load ms /1k kf", "localized"])
     out = [f"CPU: {cpu_model()}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = rows[0]["stages_ms"]["total"]["median"] if rows else 1.0
     for r in rows:
         st = r["stages_ms"]
-        cells = [r["features"], r.get("global", ""), r.get("engine", "onnxruntime"), r.get("precision", "fp32"), str(r["threads"] or "all"),
-                 "yes" if r.get("parallel") else "no"]
+        cells = [r["features"], r.get("global", ""), r.get("engine", "onnxruntime"), r.get("precision", "fp32"),
+                 str(r["threads"] or "all"), "yes" if r.get("parallel") else "no"]
         cells += [f"{st[s]['median']} ({st[s]['p90']})" if s in st else "" for s in stages]
         t = st["total"]
         cells.append(" / ".join(f"{t.get(k, float('nan')):.1f}" for k in ("median", "mean", "p90", "max")))

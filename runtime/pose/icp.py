@@ -307,9 +307,7 @@ class DepthQuery:
 
     def subset(self, which) -> "DepthQuery":
         """The same query against the candidates numbered in ``which`` (its points shared)."""
-        sub = DepthQuery(self.depth, self.intrinsics, [self.candidates[int(i)] for i in which])
-        sub.max_range, sub._points = self.max_range, self._points
-        return sub
+        return self.against([self.candidates[int(i)] for i in which])
 
     def against(self, candidates) -> "DepthQuery":
         """The same query against ``candidates`` (its points, made or to be made, shared): the
