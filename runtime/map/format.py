@@ -57,8 +57,10 @@ MAP_FORMAT = "rgbd-reloc-map/1"
 # map's icp gate changed, BENCHMARKS.md "Session 13"); 4: the depth-only search's grid reaches two
 # steps along each axis (``IcpConfig.search_reach``), met by the same held-out attempts
 # (BENCHMARKS.md "Session 14"); 5: the gate's inlier ratio at 0.05 (``PoseConfig.min_inlier_ratio``),
-# which the gate's calibration applies to its held-out attempts (BENCHMARKS.md "Session 16").
-BUILD_RULES = 5
+# which the gate's calibration applies to its held-out attempts (BENCHMARKS.md "Session 16"); 6: the
+# ICP refinement on 3000 points (``IcpConfig.refine_points``), which the held-out attempts meet too
+# (BENCHMARKS.md "Session 18").
+BUILD_RULES = 6
 
 
 SMALL_W, SMALL_H = 160, 120

@@ -71,7 +71,9 @@ class IcpConfig:
     refine_levels: int = 2               # refine_pose runs the last this many levels
     max_refine_shift: float = 0.15       # metres: a refinement that moves the pose further is refused
     max_refine_turn: float = 6.0         # degrees
-    refine_points: int = 1200            # source points per level in refine_pose / refine_joint
+    # source points per level in refine_pose / refine_joint: the ICP's error lies mostly along the
+    # depth's weakest direction and falls with the points (BENCHMARKS.md "Session 18")
+    refine_points: int = 3000
     tolerance: float = 5e-4              # an ICP level stops once an update moves < this (rad and m)
 
 

@@ -291,11 +291,17 @@ def test_colour_and_depth_that_no_pose_reconciles_give_no_feature_pose(setup):
                     icp=replace(PoseConfig().icp, max_refine_shift=1e-5, max_refine_turn=1e-3))
     est = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], moved)
     assert not est.ok and "moved the pose" in est.reason
-    # with the depth-only fallback (the default) the frame is answered from the depth: within
-    # 5 cm / 5 deg, at the depth's instant (1.5 degrees from the colour's)
-    auto = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], PoseConfig())
+    # with the depth-only fallback (method "auto", the default) the frame whose feature pose is so
+    # refused is answered from the depth: within 5 cm / 5 deg, at the depth's instant (1.5 degrees
+    # from the colour's)
+    auto = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], replace(strict, method="auto"))
     t, a = _err(auto.T_wc, q.pose)
     assert auto.ok and auto.method == "icp" and t < 0.05 and a < 5.0
+    # the defaults' own bound is met by the refined centre with the colour's rotation, within
+    # 5 cm / 5 deg too
+    default = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], PoseConfig())
+    t, a = _err(default.T_wc, q.pose)
+    assert default.ok and default.details["refine_why"].startswith("refused") and t < 0.05 and a < 5.0
 
 
 def test_a_disagreeing_frame_takes_the_depth_refinement_before_any_search(setup):
