@@ -58,9 +58,11 @@ def _patch():
 
     def decide(T_feat, T_ref, Xw, uv, intr, conf):
         T, out = refined_pose(T_feat, T_ref, Xw, uv, intr, conf)
+        if "reprojection_mixed_px" not in out:       # no mixed pose was formed: nothing to compare
+            return T, out
         ev = depth_evidence(_seen["depth"], _seen["intr"], _seen["cands"], T_ref, _seen["icp"], scene=_seen["scene"],
                             information=True)
-        if ev is None or "reprojection_mixed_px" not in out:
+        if ev is None:
             return T, out
         info_feat, info_depth = point_information(_seen["Pc"], _seen["Xin"], T_feat)[0], ev["information"]
         half = T_ref.copy()
