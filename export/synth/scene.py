@@ -78,6 +78,20 @@ class SceneConfig:
             d["query_kinds"] = list(self.query_kinds)
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "SceneConfig":
+        """The configuration ``to_dict`` wrote (scene.json's "config"); fields it does not know
+        are left out."""
+        def tuples(x: dict) -> dict:          # JSON gives back lists where the fields hold tuples
+            return {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
+        kw = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        if kw.get("depth_noise") is not None:
+            kw["depth_noise"] = DepthNoise(**tuples(kw["depth_noise"]))
+        if "hand" in kw:
+            kw["hand"] = HandHeld(**tuples(kw["hand"]))
+        kw["query_kinds"] = tuple(kw.get("query_kinds", ()))
+        return cls(**kw)
+
 
 CONFS = {
     # a full scene: 300 map frames, one 100-frame query walk, 640x480 PNG with sensor noise
@@ -150,6 +164,14 @@ class SynthScene:
     def poses(self, name: str) -> np.ndarray:
         """Ground truth T_wc of a walk's frames (at their colour instants), in the scaled world."""
         return _scale_poses(self._unscaled_poses(name), self.conf.scale)
+
+    def depth_poses(self, name: str) -> np.ndarray:
+        """T_wc of a walk's frames at their depth images' instants (``depth_delay`` after the
+        colour's for a hand-held walk, the same as ``poses`` for a loop walk), scaled world."""
+        walk = self.paths[name]
+        if isinstance(walk, LoopPath):
+            return self.poses(name)
+        return _scale_poses(walk.pose_at(self.times(name) + self.conf.hand.depth_delay), self.conf.scale)
 
     def frame(self, name: str, i: int, poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Frame i of a walk: (colour BGR uint8, depth float32 metres, T_wc), sensor effects applied.

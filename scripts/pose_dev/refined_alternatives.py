@@ -49,33 +49,17 @@ _truth: dict = {}      # frame name -> (T_wc at the colour's instant, at the dep
 
 
 def _depth_instants(queries: Path) -> dict:
-    """``{name: (T_colour, T_depth)}`` of a hand-held synthetic query walk, from the scene.json of
-    the folder above it; {} for any other folder."""
+    """``{name: (T_colour, T_depth)}`` of a synthetic query walk (the two the same on a loop walk),
+    from the scene.json of the folder above it; {} for any other folder."""
     meta_path, info = queries / "meta.json", queries.parent / "scene.json"
     meta = json.loads(meta_path.read_text()).get("synthetic") if meta_path.is_file() else None
     if not meta or not info.is_file():
         return {}
-    from dataclasses import fields
-
-    from rgbd_reloc.export.synth.handheld import HandHeld
-    from rgbd_reloc.export.synth.noise import DepthNoise
-    from rgbd_reloc.export.synth.scene import SceneConfig, _scale_poses, build_scene
-    c = json.loads(info.read_text())["config"]
-    known = {f.name for f in fields(SceneConfig)}
-    c = {k: v for k, v in c.items() if k in known}
-    if c.get("depth_noise") is not None:
-        c["depth_noise"] = DepthNoise(**c["depth_noise"])
-    if "hand" in c:
-        c["hand"] = HandHeld(**c["hand"])
-    c["query_kinds"] = tuple(c.get("query_kinds", ()))
-    scene = build_scene(int(meta["seed"]), SceneConfig(**c))
-    walk = scene.paths.get(meta["walk"])
-    if walk is None or not hasattr(walk, "pose_at"):
+    from rgbd_reloc.export.synth.scene import SceneConfig, build_scene
+    scene = build_scene(int(meta["seed"]), SceneConfig.from_dict(json.loads(info.read_text())["config"]))
+    if meta["walk"] not in scene.paths:
         return {}
-    t = walk.times(scene.frame_count(meta["walk"]))
-    s = scene.conf.scale
-    Tc = _scale_poses(walk.pose_at(t), s)
-    Td = _scale_poses(walk.pose_at(t + scene.conf.hand.depth_delay), s)
+    Tc, Td = scene.poses(meta["walk"]), scene.depth_poses(meta["walk"])
     return {f.name: (Tc[i], Td[i]) for i, f in enumerate(open_frames(queries))}
 
 
@@ -151,14 +135,14 @@ def _patch():
         reproj["mixed (reported)"] = estimate._median_reprojection(T, Xw, uv, intr)
         extra = {}
         truth = _truth.get(_seen.get("name"))
-        if truth is not None and not (_apart(T, truth[0])[0] <= 0.05 and _apart(T, truth[0])[1] <= 5.0):
-            ev = lambda P: depth_evidence(_seen["depth"], _seen["intr"], _seen["cands"], P, _seen["icp"],  # noqa: E731
-                                          scene=_seen["scene"])
+        if truth is not None and frame_status({"ok": True, "pose": T}, truth[0]) != "correct":
+            fit = [depth_evidence(_seen["depth"], _seen["intr"], _seen["cands"], P, _seen["icp"], scene=_seen["scene"])
+                   for P in (T_ref, truth[1])]
             back = icp(truth[1])
             extra["truth"] = {"refined_vs_depth_instant": _apart(T_ref, truth[1]),
                               "feature_vs_depth_instant": _apart(T_feat, truth[1]),
-                              "fit_refined": [ev(T_ref)["rmse"], ev(T_ref)["fitness"]],
-                              "fit_truth": [ev(truth[1])["rmse"], ev(truth[1])["fitness"]],
+                              "fit_refined": [fit[0]["rmse"], fit[0]["fitness"]],
+                              "fit_truth": [fit[1]["rmse"], fit[1]["fitness"]],
                               "icp_from_truth": None if back is None else _apart(back, truth[1])}
         return T, {**out, "alternatives": {k: np.asarray(v).tolist() for k, v in alts.items()},
                    "reprojection_alternatives": reproj, **extra,

@@ -116,14 +116,14 @@ def test_fast_depth_is_taken_after_colour(suite):
     """A fast query's depth agrees with the pose depth_delay after its colour instant, not with the
     colour instant's pose (its ground truth): reprojected into the nearest map frame's depth."""
     scale, sc = _scene("room")
-    walk, delay = sc.paths["query-fast"], sc.conf.hand.depth_delay
+    walk = sc.paths["query-fast"]
     m, q = open_frames(suite / "room" / "map"), open_frames(suite / "room" / "query-fast")
-    times = sc.times("query-fast")
+    times, depth_poses = sc.times("query-fast"), sc.depth_poses("query-fast")
     assert np.allclose([fr.timestamp for fr in q], times, atol=1e-6)
     ratios = []
     for i, fr in enumerate(q):
         T_colour = fr.pose
-        T_depth = walk.pose_at([times[i] + delay])[0]
+        T_depth = depth_poses[i]
         assert np.allclose(T_colour, walk.pose_at([times[i]])[0], atol=1e-6)
         j = min(range(len(m)), key=lambda k: np.linalg.norm(m[k].pose[:3, 3] - T_colour[:3, 3])
                 + g.rotation_error_deg(m[k].pose, T_colour) / 30)

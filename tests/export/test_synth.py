@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from rgbd_reloc.export.synth.cli import main as synth_main
 from rgbd_reloc.export.synth.noise import DepthNoise, apply_depth_noise, depth_edges, image_motion, motion_blur
-from rgbd_reloc.export.synth.scene import build_scene, make_config, render_scene
+from rgbd_reloc.export.synth.scene import SceneConfig, build_scene, make_config, render_scene
 from rgbd_reloc.export.synth.trajectory import camera_pose
 from rgbd_reloc.runtime.core import geometry as g
 from rgbd_reloc.runtime.io.demo import demo_dir
@@ -178,6 +178,26 @@ def test_render_scene_is_deterministic_by_seed(tmp_path):
         render_scene(tmp_path / "a", seed=7, conf="test", map_frames=4, query_frames=2)
     info = json.loads((tmp_path / "a" / "scene.json").read_text())
     assert info["seed"] == 5 and info["config"]["map_frames"] == 4
+
+
+def test_scene_json_config_gives_back_the_scene(tmp_path):
+    """scene.json's "config" read back (``SceneConfig.from_dict``) rebuilds the same walks; a
+    hand-held walk's depth poses are its poses ``depth_delay`` later, a loop walk's its poses."""
+    conf = make_config("test", map_frames=4, query_frames=3, query_kinds=("fast",), scale=2.0,
+                       depth_noise=DepthNoise())
+    render_scene(tmp_path, seed=4, conf=conf)
+    back = SceneConfig.from_dict(json.loads((tmp_path / "scene.json").read_text())["config"])
+    assert back == conf
+    assert SceneConfig.from_dict(make_config("test").to_dict()) == make_config("test")
+    sc = build_scene(4, back)
+    written = open_frames(tmp_path / "query-fast")
+    assert np.allclose(sc.poses("query-fast"), [f.pose for f in written], atol=1e-6)
+    walk, times = sc.paths["query-fast"], sc.times("query-fast")
+    later = walk.pose_at(times + conf.hand.depth_delay)
+    assert np.allclose(sc.depth_poses("query-fast")[:, :3, :3], later[:, :3, :3])
+    assert np.allclose(sc.depth_poses("query-fast")[:, :3, 3], 2.0 * later[:, :3, 3])
+    assert not np.allclose(sc.depth_poses("query-fast"), sc.poses("query-fast"), atol=1e-4)
+    assert np.array_equal(sc.depth_poses("map"), sc.poses("map"))
 
 
 def test_rooms_vary_across_seeds():
