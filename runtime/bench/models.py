@@ -294,6 +294,8 @@ def profile_ort(path, x: np.ndarray, threads: int, runs: int = 20, warmup: int =
     total = max(sum(by_op.values()), 1e-9)
     return {"model": Path(path).name, "threads": int(threads), "runs": len(timed),
             "model_run_median_ms": round(float(np.median(timed)) / 1e3, 2) if timed else None,
+            # the nodes' time is part of the runs': their mean is the like to compare it with
+            "model_run_mean_ms": round(float(np.mean(timed)) / 1e3, 2) if timed else None,
             "node_time_mean_ms": round(total / n / 1e3, 2),
             "ops_ms": [{"op": op, "ms": round(us / n / 1e3, 3), "share": round(us / total, 3)}
                        for op, us in sorted(by_op.items(), key=lambda kv: -kv[1])],

@@ -114,7 +114,10 @@ def test_models_command_profiles_onnxruntime_and_torch(hard_query, tmp_path, cap
     for p in res["profile"]:
         # convolutions are where both spend most of their time
         assert p["runs"] == 20 and p["ops_ms"][0]["op"] in ("Conv", "FusedConv")
-        assert 0 < p["node_time_mean_ms"] <= 1.5 * p["model_run_median_ms"]
+        # the nodes run inside the runs (one thread, one after another): their time is at most the
+        # runs' own, and most of it (the session's overhead around them is small); means both, so
+        # that one run slowed by other work on the machine counts the same on both sides
+        assert 0.3 * p["model_run_mean_ms"] < p["node_time_mean_ms"] <= p["model_run_mean_ms"] + 0.02
         assert abs(sum(o["share"] for o in p["ops_ms"]) - 1.0) < 0.01
         assert p["torch"]["runs"] == 20 and any("conv" in o["op"] for o in p["torch"]["ops_ms"][:3])
         if _has_openvino():
