@@ -59,8 +59,10 @@ MAP_FORMAT = "rgbd-reloc-map/1"
 # (BENCHMARKS.md "Session 14"); 5: the gate's inlier ratio at 0.05 (``PoseConfig.min_inlier_ratio``),
 # which the gate's calibration applies to its held-out attempts (BENCHMARKS.md "Session 16"); 6: the
 # ICP refinement on 3000 points (``IcpConfig.refine_points``), which the held-out attempts meet too
-# (BENCHMARKS.md "Session 18").
-BUILD_RULES = 6
+# (BENCHMARKS.md "Session 18"); 7: no mixed pose where the refinement moved the feature inliers'
+# reprojection more than ``PoseConfig.mixed_max_growth`` times, which the held-out attempts meet
+# too (BENCHMARKS.md "Session 20").
+BUILD_RULES = 7
 
 
 SMALL_W, SMALL_H = 160, 120

@@ -86,6 +86,13 @@ class PoseConfig:
     # inliers' reprojection minimised from the refined pose in all six degrees ("pnp"), or the
     # feature pose ("kabsch"). docs/pose.md, session 5
     refused_refinement: str = "rotation"
+    # ... and that stands only where the refinement moved the feature inliers' reprojection by at
+    # most this multiple of the feature pose's median error (plus refine_px): the mixed pose
+    # assumes that the refinement followed the depth's instant, a small turn away; a refinement
+    # that moved them much farther found the depth fitting somewhere else, and colour and depth
+    # disagree (a ratio of two pixel errors, free of the scene's scale; BENCHMARKS.md "Session
+    # 20"). 0: no such bound, as before session 20
+    mixed_max_growth: float = 10.0
     # when the refinement is refused and what stands instead (``refused_refinement``) does not meet
     # the colour's bound either, or the refinement moved the pose past icp.max_refine_shift /
     # max_refine_turn, the colour and the depth disagree about the pose: "refuse" reports no feature

@@ -470,8 +470,9 @@ def _refined_pose(T_feat, T_ref, Xw, uv, intr: Intrinsics, conf: PoseConfig):
     worse than ``refine_rel`` of it plus ``refine_px``. Otherwise ``refused_refinement`` says what
     stands instead: the refined centre with the colour's rotation (``colour_rotation``), the
     reprojection minimised from the refined pose (PnP), or the feature pose, the first two only
-    when they meet the same bound. A map whose poses are the depth camera's (``refine_check`` False)
-    takes the refinement unchecked."""
+    when they meet the same bound and the refinement moved the error by at most
+    ``mixed_max_growth`` times (no mixed pose otherwise: colour and depth disagree). A map whose
+    poses are the depth camera's (``refine_check`` False) takes the refinement unchecked."""
     e0, e1 = _median_reprojection(T_feat, Xw, uv, intr), _median_reprojection(T_ref, Xw, uv, intr)
     out = {"reprojection_px": e0, "reprojection_refined_px": e1}
     if conf.refine_check is False:
@@ -483,6 +484,11 @@ def _refined_pose(T_feat, T_ref, Xw, uv, intr: Intrinsics, conf: PoseConfig):
     if conf.refused_refinement == "kabsch":
         return T_feat, {**out, "refine_why": why}
     what = "rotation" if conf.refused_refinement == "rotation" else "pose (PnP)"
+    grown = conf.mixed_max_growth * e0 + conf.refine_px
+    if conf.mixed_max_growth > 0 and e1 > grown:
+        return T_feat, {**out, "disagree": True,
+                        "refine_why": f"{why}; it moved them more than {conf.mixed_max_growth:g} times "
+                                      f"(> {grown:.2f} px): no mixed pose"}
     Tc = colour_rotation(T_ref, Xw, uv, intr) if what == "rotation" else _refine_pnp(T_ref, Xw, uv, intr)
     ec = _median_reprojection(Tc, Xw, uv, intr)
     out["reprojection_mixed_px"] = ec

@@ -337,3 +337,28 @@ def test_a_disagreeing_frame_takes_the_depth_refinement_before_any_search(setup)
     assert not est.ok and est.details["icp"]["hypotheses"] > 1
     with pytest.raises(InputError, match="disagreement"):
         estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], PoseConfig(disagreement="maybe"))
+
+
+def test_no_mixed_pose_where_the_refinement_moved_the_colour_far(setup):
+    """The mixed pose (the refined centre with the colour's rotation) stands only where the
+    refinement moved the feature inliers' reprojection by at most ``mixed_max_growth`` times the
+    feature pose's error: the depth warped by 1.5 degrees grows it a few times, which the default
+    bound takes; a bound under that growth leaves colour and depth disagreeing, with the figures."""
+    q = setup["query"]
+    warped = _turned_depth(setup, 1.5)
+    conf = PoseConfig(method="features")
+    mixed = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], conf)
+    assert mixed.ok and "reprojection_mixed_px" in mixed.details, mixed.reason
+    growth = mixed.details["reprojection_refined_px"] / mixed.details["reprojection_px"]
+    assert 1.0 < growth < conf.mixed_max_growth
+    t, a = _err(mixed.T_wc, q.pose)
+    assert t < 0.05 and a < 5.0
+    tight = replace(conf, mixed_max_growth=0.5 * growth, refine_px=0.0)
+    est = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], tight)
+    assert not est.ok and est.T_wc is None and est.details["T_depth"] is not None
+    assert est.reason.startswith("colour and depth disagree about the pose") and "no mixed pose" in est.reason
+    assert "reprojection_mixed_px" not in est.details
+    # 0: no such bound, the mixed pose as before
+    off = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], replace(conf, mixed_max_growth=0.0))
+    assert off.ok and "reprojection_mixed_px" in off.details
+    np.testing.assert_array_equal(off.T_wc, mixed.T_wc)
