@@ -105,6 +105,12 @@ class PoseConfig:
     # depth-only search at once, as before session 12 (map calibration keeps that: its choices were
     # made with it). BENCHMARKS.md "Session 12"
     disagreement_fallback: str = "refinement"
+    # a depth-only pose is refused where a refused feature attempt with at least the gate's inlier
+    # count has fewer than this share of its inliers in front of the camera and inside the image
+    # seen from it: the colour image shows what the camera looks at, and a pose turned away from it
+    # (the depth of another view fitting) is not the camera's (BENCHMARKS.md "Session 20"). 0: no
+    # such check
+    depth_only_colour_in_view: float = 0.5
 
 
 # The PoseConfig fields that are lengths in metres at ``PoseConfig.ref_depth`` (see ``for_query``).

@@ -260,11 +260,14 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
             inliers=r.inliers, num_correspondences=r.num_points, method="icp", T_attempt=r.T_wc,
             inlier_ratio=r.fitness, rmse=r.rmse, timings=timings, details=r.details,
             information=r.details.get("information"))
+        why = _colour_contradicts(icp_est.T_wc, est, intrinsics, conf) if icp_est.ok else ""
+        if why:
+            icp_est.ok, icp_est.T_wc, icp_est.information, icp_est.reason = False, None, None, why
         if icp_est.ok or est is None:
             if not icp_est.ok and est is None and query_feats is not None and len(query_feats) == 0:
                 icp_est.reason = f"no local features; depth-only: {r.reason}"
             return icp_est
-        est.reason = f"{est.reason}; depth-only: {r.reason}"
+        est.reason = f"{est.reason}; depth-only: {icp_est.reason}"
         est.details["icp"] = r.details
         return est
     if est is None:
@@ -276,6 +279,29 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
             why += " and no depth for depth-only ICP"
         return PoseEstimate(False, None, reason=why, timings=timings)
     return est
+
+
+def _colour_contradicts(T_wc, est: PoseEstimate | None, intr: Intrinsics, conf: PoseConfig) -> str:
+    """Why the colour refutes a depth-only pose T_wc, or "": a refused feature attempt with at least
+    the gate's inlier count whose inliers, seen from T_wc, are less than ``depth_only_colour_in_view``
+    in front of the camera and inside the image (the colour image shows what the camera looks at;
+    a depth-only pose turned away from it fits the depth of another view)."""
+    got = None if est is None else est.details.get("colour_inliers")
+    if got is None or conf.depth_only_colour_in_view <= 0 or T_wc is None:
+        return ""
+    need = conf.min_inliers if est.method == "kabsch" else conf.pnp_min_inliers
+    if est.inliers < need:
+        return ""
+    Xc = transform(inv_se3(T_wc), got[0])
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intr.fx * Xc[:, 0] / z + intr.cx
+        v = intr.fy * Xc[:, 1] / z + intr.cy
+    seen = float(np.mean((z > 1e-6) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)))
+    if seen >= conf.depth_only_colour_in_view:
+        return ""
+    return (f"the colour contradicts the depth-only pose: {100 * seen:.0f} % of the feature attempt's "
+            f"{est.inliers} inliers in view from it (< {100 * conf.depth_only_colour_in_view:.0f} %)")
 
 
 def _solve(query_feats, lifted, intr, qi, Xw, conf: PoseConfig):
@@ -556,7 +582,9 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     support = {cands[c].name: int(k) for c, k in zip(support_idx, counts)}
     d_kf, a_kf = _keyframe_agreement(T, cands, support_idx)
     confidence = _confidence_from_evidence(uniq, ratio, spread, conf, min_spread=min_spread)
-    details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf, "inlier_range": at_range * conf.ref_depth}
+    details = {"keyframe_distance": d_kf, "keyframe_angle": a_kf, "inlier_range": at_range * conf.ref_depth,
+               # the inliers' world points and query pixels: what a depth-only pose is checked against
+               "colour_inliers": (Xw[inl], uv[inl])}
     dev = None
     kab = method == "kabsch"
     if conf.depth_check and kab and scene.usable and check_depth:

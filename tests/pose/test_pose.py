@@ -18,7 +18,7 @@ from rgbd_reloc.runtime.core.errors import InputError
 from rgbd_reloc.runtime.features.opencv import make_opencv_extractor
 from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.pose.config import PoseConfig
-from rgbd_reloc.runtime.pose.estimate import estimate_pose, inlier_spread
+from rgbd_reloc.runtime.pose.estimate import _colour_contradicts, estimate_pose, inlier_spread
 from rgbd_reloc.runtime.pose.icp import downsample_depth
 from rgbd_reloc.runtime.pose.view import KeyframeView
 
@@ -362,3 +362,25 @@ def test_no_mixed_pose_where_the_refinement_moved_the_colour_far(setup):
     off = estimate_pose(setup["feats"], warped, q.intrinsics, setup["near"], replace(conf, mixed_max_growth=0.0))
     assert off.ok and "reprojection_mixed_px" in off.details
     np.testing.assert_array_equal(off.T_wc, mixed.T_wc)
+
+
+def test_the_colour_vetoes_a_depth_only_pose_turned_away_from_it(setup):
+    """A feature attempt the depth check refuses (here a fitness bound no pose meets) leaves the
+    answer to the depth-only fallback, which the colour's inliers then vet: a correct depth-only pose
+    sees them all in view; the same pose turned 180 degrees about the camera's vertical axis (as a
+    desk seen from its far side) sees none and is refused, with the share in the reason."""
+    q = setup["query"]
+    conf = PoseConfig(min_depth_fitness=1.01)
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], conf)
+    assert est.ok and est.method == "icp", est.reason
+    t, a = _err(est.T_wc, q.pose)
+    assert t < 0.05 and a < 5.0
+    feat = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], replace(conf, method="features"))
+    assert not feat.ok and feat.inliers >= conf.min_inliers
+    assert _colour_contradicts(est.T_wc, feat, q.intrinsics, conf) == ""
+    flipped = est.T_wc @ se3(rotvec_to_R(np.radians([0.0, 180.0, 0.0])), np.zeros(3))
+    why = _colour_contradicts(flipped, feat, q.intrinsics, conf)
+    assert why.startswith("the colour contradicts the depth-only pose: 0 %")
+    assert _colour_contradicts(flipped, feat, q.intrinsics, replace(conf, depth_only_colour_in_view=0.0)) == ""
+    # a feature attempt under the gate's inlier count is no evidence against it
+    assert _colour_contradicts(flipped, feat, q.intrinsics, replace(conf, min_inliers=feat.inliers + 1)) == ""
