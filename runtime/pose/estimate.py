@@ -37,6 +37,7 @@ from ..core.errors import InputError
 from ..core.geometry import (
     inv_se3,
     lift_keypoints,
+    project,
     ransac_kabsch,
     rotation_error_deg,
     se3,
@@ -293,11 +294,9 @@ def _colour_contradicts(T_wc, est: PoseEstimate | None, intr: Intrinsics, conf: 
     if est.inliers < need:
         return ""
     Xc = transform(inv_se3(T_wc), got[0])
-    z = Xc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = intr.fx * Xc[:, 0] / z + intr.cx
-        v = intr.fy * Xc[:, 1] / z + intr.cy
-    seen = float(np.mean((z > 1e-6) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)))
+        u, v = project(Xc, intr).T
+    seen = float(np.mean((Xc[:, 2] > 1e-6) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)))
     if seen >= conf.depth_only_colour_in_view:
         return ""
     return (f"the colour contradicts the depth-only pose: {100 * seen:.0f} % of the feature attempt's "
