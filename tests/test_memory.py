@@ -27,14 +27,13 @@ QUERY_IDX = (2, 33, 61, 88, 117, 146)
 # Peak-RSS map: 100 keyframes spread over the whole kitchen, XFeat 2000 + NetVLAD (as shipped).
 RSS_MAP_IDX = range(0, 1000, 10)
 RSS_QUERY_IDX = (5, 155, 305, 455, 605, 755, 905)
-# Measured (docs/bench_memory.md), 2-core machine, 2 threads, this map and these queries. Private
-# (anonymous) memory after the queries: lazy views 172-173 MiB, every view built up front (the former
-# Localizer) 237-238 MiB, the same in the development venv and in a fresh CI venv. The file-backed
-# part of RSS (shared libraries, the mapped map) is not the code's doing and depends on the page
-# cache: 66 MiB in the development venv, 106 MiB in a freshly installed one (its libraries' pages
-# are all cached, so the kernel maps more of them per fault), which once pushed a bound on the total
-# over. So the tight bound is on private memory: 33 MiB (19 %) above lazy, 32 MiB under eager; the
-# total peak is held to the product's goal (400 MB).
+# Measured (docs/bench_memory.md, "Tests"), 2 threads, this map and these queries. The bound is on
+# private (anonymous) memory: the file-backed part of RSS (shared libraries, the mapped map) is not
+# the code's doing and depends on the page cache. The private memory of the networks themselves
+# depends on the CPU and the engine's precision (bf16 where the CPU has it), so what tells lazy views
+# from every view built up front (the former Localizer) is the difference between the two processes,
+# held against the bytes of the views the lazy one does not build; the total is held to the product's
+# goal (400 MB).
 ANON_BOUND_MIB = 205
 RSS_BOUND_MIB = 381       # 400 MB
 
@@ -131,6 +130,15 @@ def rss_map(kitchen_dir, tmp_path_factory):
     return path
 
 
+def _view_mib(map_path) -> float:
+    """MiB of every keyframe's view together: the arrays ``KeyframeView`` holds (float32 keypoints,
+    descriptors and scores, float64 points, the valid mask, the float32 small depth)."""
+    m = load_map(map_path)
+    n = len(m.keypoints)
+    per_kp = 4 * (2 + m.descriptors.shape[1] + 1) + 8 * 3 + 1
+    return (n * per_kp + 4 * m.depth_small[0].size * len(m)) / 2**20
+
+
 def _child_peak(map_path, kitchen_dir, mode) -> dict:
     # Two threads everywhere: per-thread buffers of onnxruntime and BLAS scale with the thread count.
     env = dict(os.environ, OMP_NUM_THREADS="2", OPENBLAS_NUM_THREADS="2", MKL_NUM_THREADS="2")
@@ -148,7 +156,9 @@ def test_peak_rss_of_a_localizing_process_stays_under_the_bound(rss_map, kitchen
     assert lazy["views"] <= 16
     assert lazy["anon"] <= ANON_BOUND_MIB, f"private memory {lazy['anon']} MiB over {ANON_BOUND_MIB} MiB: {lazy}"
     assert lazy["peak"] <= RSS_BOUND_MIB, f"peak RSS {lazy['peak']} MiB over the {RSS_BOUND_MIB} MiB bound: {lazy}"
-    # The bound is tight enough to catch the former behaviour: every keyframe's view resident.
+    # The measure can see the former behaviour (every keyframe's view resident): the eager process
+    # holds at least half the bytes of the views the lazy one left unbuilt on top of its memory.
     eager = _child_peak(rss_map, kitchen_dir, "eager")
     assert eager["views"] == len(RSS_MAP_IDX)
-    assert eager["anon"] > ANON_BOUND_MIB, eager
+    unbuilt = _view_mib(rss_map) * (len(RSS_MAP_IDX) - lazy["views"]) / len(RSS_MAP_IDX)
+    assert eager["anon"] - lazy["anon"] > 0.5 * unbuilt, (eager, lazy, unbuilt)

@@ -176,7 +176,7 @@ def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"
                 rows.append({**row, "error": str(e)})
                 continue
             m = s.get("metrics", {})
-            row.update({"queries": m.get("queries", 0), "full": m.get("success_5cm_5deg"),
+            row.update({"engine": s.get("engine"), "queries": m.get("queries", 0), "full": m.get("success_5cm_5deg"),
                         "precision": m.get("precision_5cm_5deg"), "reported": m.get("reported"),
                         "median_rot_deg": m.get("median_rotation_deg"),
                         "median_trans_cm": m.get("median_translation_cm")})

@@ -139,13 +139,14 @@ def cmd_suite(a) -> int:
                      limit=a.limit, log=log, precision=a.precision, features=a.features,
                      global_desc=a.global_desc)
     cpu = cpu_model()
+    engines = sorted({r["engine"] for r in rows if r.get("engine")})
     print(f"CPU: {cpu}")
-    print(f"alpha {a.alpha}; models {a.precision}; local features {a.features or 'default'}; global "
+    print(f"engine {', '.join(engines) or '-'}; alpha {a.alpha}; models {a.precision}; local features {a.features or 'default'}; global "
           f"{a.global_desc or 'default'}; runs in {out}")
     print()
     print(suite_table(rows, configs))
     if a.json:
-        Path(a.json).write_text(json.dumps({"cpu": cpu, "alpha": a.alpha, "precision": a.precision,
+        Path(a.json).write_text(json.dumps({"cpu": cpu, "engines": engines, "alpha": a.alpha, "precision": a.precision,
                                             "features": a.features, "global": a.global_desc,
                                             "configs": configs,
                                             "suite": rows},

@@ -22,6 +22,7 @@ from rgbd_reloc.runtime.bench.suite import parse_protocol, read_suite, trusted_m
 from rgbd_reloc.runtime.cli.bench import main as bench_main
 from rgbd_reloc.runtime.core import geometry as g
 from rgbd_reloc.runtime.eval.metrics import evaluate, frame_status
+from rgbd_reloc.runtime.inference.onnx_model import resolve_engine
 from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.map.format import load_map
 
@@ -195,6 +196,10 @@ def test_bench_suite_runs_both_configs(suite, tmp_path, capsys):
         run = tmp_path / "runs" / r["protocol"] / f"{r['config']}-alpha-auto"
         summary = json.loads((run / "summary.json").read_text())
         assert summary["pose"] == r["config"] and summary["metrics"]["success_5cm_5deg"] == r["full"]
+        assert r["engine"] == summary["engine"] == resolve_engine("auto")
+    # the engine that ran (bf16 where the CPU has it changes answers) is printed and kept beside the CPU
+    info = json.loads((tmp_path / "rows.json").read_text())
+    assert info["engines"] == [resolve_engine("auto")] and f"engine {resolve_engine('auto')};" in out
     t = next(r for r in rows if r["protocol"] == "desk-trusted" and r["config"] == "default")
     assert t["trusted_queries"] == 4
     run = tmp_path / "runs" / "desk-trusted" / "default-alpha-auto"
@@ -296,21 +301,26 @@ def test_covariance_covers_the_suite_errors(suite_rows):
 
 def test_superpoint_poses_at_a_low_inlier_ratio_are_reported(suite, tmp_path):
     """The gate's inlier ratio measures the descriptor as much as the pose: with the project's
-    SuperPoint these ci-suite room queries (one of each walk) have 0.05-0.10 of their matched
-    query keypoints among the inliers, and their feature poses are right; a gate at the 0.10 of
-    before session 16 refused all three (BENCHMARKS.md "Session 16")."""
+    SuperPoint, ci-suite room queries of several walks have 0.05-0.10 of their matched query
+    keypoints among the inliers, and their feature poses are right; a gate at the 0.10 of before
+    session 16 refused every one of them (BENCHMARKS.md "Session 16"). Which queries fall in that
+    band moves with the engine's precision (bf16 where the CPU has it), so every query of the three
+    walks is tried and the band's poses are counted."""
     import rgbd_reloc.runtime as rt
     from rgbd_reloc.runtime.pose.config import PoseConfig
     from tolerances import SUCCESS_DEG, SUCCESS_M
     path = rt.build_map(suite / "room" / "map", tmp_path / "room-sp.map", features="superpoint",
                         global_desc="hybrid", log=lambda m: None)
     loc = rt.Localizer.from_map(path)
+    low = []
     try:
-        for walk, name in (("loop", "000000"), ("fast", "000003"), ("rotation", "000006")):
-            fr = next(f for f in open_frames(suite / "room" / f"query-{walk}") if f.name == name)
-            r = loc.localize(*fr.rgbd(), fr.intrinsics)
-            assert r.ok and r.method == "kabsch", (walk, r.reason)
-            assert g.translation_error(r.pose, fr.pose) < SUCCESS_M and g.rotation_error_deg(r.pose, fr.pose) < SUCCESS_DEG
-            assert PoseConfig().min_inlier_ratio <= r.decision["inlier_ratio"] < 0.10, (walk, r.decision)
+        for walk in ("loop", "fast", "rotation"):
+            for fr in open_frames(suite / "room" / f"query-{walk}"):
+                r = loc.localize(*fr.rgbd(), fr.intrinsics)
+                if r.ok and r.method == "kabsch" and r.decision["inlier_ratio"] < 0.10:
+                    assert r.decision["inlier_ratio"] >= PoseConfig().min_inlier_ratio, (walk, fr.name, r.decision)
+                    low.append((walk, fr.name, g.translation_error(r.pose, fr.pose), g.rotation_error_deg(r.pose, fr.pose)))
     finally:
         loc.close()
+    assert len(low) >= 3 and len({w for w, *_ in low}) >= 2, low
+    assert all(t < SUCCESS_M and d < SUCCESS_DEG for _, _, t, d in low), low

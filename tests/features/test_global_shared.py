@@ -56,8 +56,10 @@ def test_a_shared_map_holds_the_descriptors_of_its_own_local_pass(kitchen_dir, s
     ext = make_local_extractor("xfeat", threads=1, max_side=m.header["features"]["max_side"])
     shared = SharedGlobalRGB(ext, threads=1)
     src = open_frames(kitchen_dir)
+    # The same network on the same pixels, up to the engine's precision (bf16 on a CPU that has it,
+    # where the map's build and this pass round differently): parity, not bit-equality.
     for k, idx in ((0, 0), (7, 35)):
-        assert np.allclose(m.global_rgb[k], shared(src[idx].color()), atol=1e-5)
+        assert float(m.global_rgb[k] @ shared(src[idx].color())) > PARITY_MIN_COSINE
     # not the 224x224 network's descriptor: the map's resolution, the head's own vector
     assert float(m.global_rgb[0] @ OnnxGlobalDescriptor(kind="global-rgb", threads=1)(src[0].color())) < 0.999
 
