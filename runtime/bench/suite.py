@@ -176,8 +176,9 @@ def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"
                 rows.append({**row, "error": str(e)})
                 continue
             m = s.get("metrics", {})
-            row.update({"engine": s.get("engine"), "queries": m.get("queries", 0), "full": m.get("success_5cm_5deg"),
-                        "precision": m.get("precision_5cm_5deg"), "reported": m.get("reported"),
+            row.update({"engine": s.get("engine"), "queries": m.get("queries", 0),
+                        "full": m.get("success_5cm_5deg"), "precision": m.get("precision_5cm_5deg"),
+                        "reported": m.get("reported"),
                         "median_rot_deg": m.get("median_rotation_deg"),
                         "median_trans_cm": m.get("median_translation_cm")})
             gt = {f.name: f.pose for f in open_frames(p.query) if f.pose is not None}

@@ -141,14 +141,14 @@ def cmd_suite(a) -> int:
     cpu = cpu_model()
     engines = sorted({r["engine"] for r in rows if r.get("engine")})
     print(f"CPU: {cpu}")
-    print(f"engine {', '.join(engines) or '-'}; alpha {a.alpha}; models {a.precision}; local features {a.features or 'default'}; global "
-          f"{a.global_desc or 'default'}; runs in {out}")
+    print(f"engine {', '.join(engines) or '-'}; alpha {a.alpha}; models {a.precision}; local features "
+          f"{a.features or 'default'}; global {a.global_desc or 'default'}; runs in {out}")
     print()
     print(suite_table(rows, configs))
     if a.json:
-        Path(a.json).write_text(json.dumps({"cpu": cpu, "engines": engines, "alpha": a.alpha, "precision": a.precision,
-                                            "features": a.features, "global": a.global_desc,
-                                            "configs": configs,
+        Path(a.json).write_text(json.dumps({"cpu": cpu, "engines": engines, "alpha": a.alpha,
+                                            "precision": a.precision, "features": a.features,
+                                            "global": a.global_desc, "configs": configs,
                                             "suite": rows},
                                            indent=1, default=float) + "\n")
     return 1 if any("error" in r for r in rows) else 0

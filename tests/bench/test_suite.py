@@ -319,7 +319,8 @@ def test_superpoint_poses_at_a_low_inlier_ratio_are_reported(suite, tmp_path):
                 r = loc.localize(*fr.rgbd(), fr.intrinsics)
                 if r.ok and r.method == "kabsch" and r.decision["inlier_ratio"] < 0.10:
                     assert r.decision["inlier_ratio"] >= PoseConfig().min_inlier_ratio, (walk, fr.name, r.decision)
-                    low.append((walk, fr.name, g.translation_error(r.pose, fr.pose), g.rotation_error_deg(r.pose, fr.pose)))
+                    low.append((walk, fr.name, g.translation_error(r.pose, fr.pose),
+                                g.rotation_error_deg(r.pose, fr.pose)))
     finally:
         loc.close()
     assert len(low) >= 3 and len({w for w, *_ in low}) >= 2, low
