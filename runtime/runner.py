@@ -82,7 +82,7 @@ def run_queries(queries, map_path, out_dir, config: LocalizerConfig | None = Non
             log(f"the camera in {info.get('body_frame')}: {' '.join(info['camera_in_body'])} (from the bag)")
     mpath = resolve_map(map_path, config.features, config.global_desc, Path(cache_dir or default_cache_dir()),
                         max_features=config.max_features or 2000, threads=config.threads, log=log,
-                        precision=config.precision,
+                        precision=config.precision, engine=config.engine,
                         bag=None if bag is None else {**bag, "body_frame": None})   # the map needs the camera's poses only
     t_load = time.perf_counter()
     loc = Localizer.from_map(mpath, config)

@@ -125,24 +125,26 @@ def check_alpha(text: str) -> str:
 
 
 def run_dir_name(config: str, alpha, precision: str | None = None, features: str | None = None,
-                 global_desc: str | None = None) -> str:
+                 global_desc: str | None = None, engine: str | None = None) -> str:
     """A run's folder: the configuration and alpha, the models' precision unless fp32, the local
     features and the global descriptors unless the defaults (the folders of runs before there was a
     choice), so that a rerun resumes only its own kind of run."""
     return (f"{config}-alpha-{alpha}" + ("" if (precision or "fp32") == "fp32" else f"-{precision}")
-            + ("" if features is None else f"-{features}") + ("" if global_desc is None else f"-{global_desc}"))
+            + ("" if features is None else f"-{features}") + ("" if global_desc is None else f"-{global_desc}")
+            + ("" if engine in (None, "auto") else f"-{engine}"))
 
 
 def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"), alpha="auto",
               cache_dir=None, threads: int | None = None, limit: int | None = None, log=None,
               precision: str | None = None, features: str | None = None,
-              global_desc: str | None = None) -> list[dict]:
+              global_desc: str | None = None, engine: str | None = None) -> list[dict]:
     """Run each configuration on each protocol; one row per (protocol, configuration).
 
     ``precision``: the ONNX model variants the maps are built with and the queries run by (None:
     fp32), so that two variants are compared on the same frames. ``features``: the local backend
     the maps are built with (None: the default, ``default_features``); the queries use the map's.
-    ``global_desc``: the maps' global descriptors (None: ``default_global``).
+    ``global_desc``: the maps' global descriptors (None: ``default_global``). ``engine``: what runs
+    the ONNX models for the maps and the queries (None: ``auto``).
 
     A protocol that cannot run (a missing folder, a map that cannot be built) gives rows with its
     ``error`` and the suite goes on with the next.
@@ -156,13 +158,14 @@ def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"
     rows = []
     for p in protocols:
         try:
-            mpath = resolve_map(p.map, features, global_desc, cache, threads=threads, log=log, precision=precision)
+            mpath = resolve_map(p.map, features, global_desc, cache, threads=threads, log=log, precision=precision,
+                                engine=engine)
         except (RelocError, OSError) as e:
             log(f"{p.name}: {e}")
             rows += [{"protocol": p.name, "config": c, "error": str(e)} for c in configs]
             continue
         for c in configs:
-            run = out / p.name / run_dir_name(c, alpha, precision, features, global_desc)
+            run = out / p.name / run_dir_name(c, alpha, precision, features, global_desc, engine)
             log(f"{p.name}: {c} (alpha {alpha}) -> {run}")
             row = {"protocol": p.name, "config": c, "alpha": alpha, "models": precision or "fp32",
                    "features": features or default_features(),
@@ -170,7 +173,7 @@ def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"
                    "map": str(p.map), "query": str(p.query), "out": str(run)}
             try:
                 s = run_queries(p.query, mpath, run, alpha=alpha, pose=c, cache_dir=cache, threads=threads,
-                                limit=limit, log=log, precision=precision)
+                                limit=limit, log=log, precision=precision, engine=engine or "auto")
             except (RelocError, OSError) as e:
                 log(f"{p.name}: {c}: {e}")
                 rows.append({**row, "error": str(e)})

@@ -17,6 +17,7 @@
       from the export side: `python -m rgbd_reloc.export.bench models QUERIES ...` (same options)
 
   reloc-bench suite SUITE_DIR [--configs default,baseline] [--alpha auto|0.5] [--protocol NAME=MAP:QUERY]
+                    [--engine auto|onnxruntime|openvino|openvino-bf16]
       every pose configuration on every protocol of a suite (reloc-synth suite) and of any other
       map/query pair given: full success, precision, share reported, median rotation error, and
       full success on the trusted queries where the query folder lists them (trusted.txt)
@@ -31,7 +32,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from ..core.choices import GLOBAL_KINDS, LOCAL_FEATURES, PRECISIONS
+from ..core.choices import ENGINES, GLOBAL_KINDS, LOCAL_FEATURES, PRECISIONS
 from ..core.errors import FrameError, InputError
 from .options import cache_options, run_cli, threads_options
 
@@ -137,7 +138,7 @@ def cmd_suite(a) -> int:
     out = Path(a.out) if a.out else (Path(a.suite) / "runs" if a.suite else Path("reloc-bench-suite"))
     rows = run_suite(protocols, out, configs=configs, alpha=a.alpha, cache_dir=a.cache_dir, threads=a.threads,
                      limit=a.limit, log=log, precision=a.precision, features=a.features,
-                     global_desc=a.global_desc)
+                     global_desc=a.global_desc, engine=a.engine)
     cpu = cpu_model()
     engines = sorted({r["engine"] for r in rows if r.get("engine")})
     print(f"CPU: {cpu}")
@@ -250,6 +251,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--global", dest="global_desc", choices=GLOBAL_KINDS, default=None,
                    help="global descriptors the maps are built with (default: hybrid; see reloc-map build "
                         "--global); runs with a named one go to folders named with it")
+    p.add_argument("--engine", choices=list(ENGINES), default="auto",
+                   help="what runs the ONNX models, for the maps and the queries (default auto, as reloc-run "
+                        "--engine); runs with another go to folders named with it, and a bf16 engine's maps "
+                        "are cached apart")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
     p.set_defaults(fn=cmd_suite)
     return ap

@@ -3,7 +3,7 @@
   reloc-map build FRAMES --out MAP [--features xfeat|superpoint|sift|asift|orb] [--global shared|hybrid|netvlad|thumbnail]
                                    [--keyframe-motion METRES,DEGREES] [--max-features N]
                                    [--precision fp32|fp16|int8] [--local-side auto|full|PIXELS]
-                                   [--from-colmap MODEL_DIR]
+                                   [--from-colmap MODEL_DIR] [--engine auto|onnxruntime|openvino|openvino-bf16]
   reloc-map calibrate MAP [--frames FRAMES]     the pose reference and gate of a map built before them
   reloc-map verify MAP                          every array against the sha256 in its header
   reloc-map info MAP                            extent, keyframes, points, size, calibrations
@@ -16,7 +16,8 @@ reconstruction of the frames (--from-colmap; scaled to metres by the depth). The
 features and their world-frame 3D points of every keyframe, the auto-alpha calibration and the pose
 reference (which camera the poses are: `reloc-map calibrate MAP` for a map built before it).
 --precision picks the shipped ONNX variants (models/<stem>.<precision>.onnx) the map is built with;
-the header records it, and reloc-run opens the map with the same ones.
+the header records it, and reloc-run opens the map with the same ones. --engine runs them (the
+header records the engine it resolved to: on a CPU with native bf16, auto computes in bf16).
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.choices import ENGINES
 from ..core.errors import FrameError
 from ..core.progress import progress
 from ..features.factory import default_features, default_global
@@ -77,7 +79,7 @@ def cmd_build(a) -> int:
     out = build_map(frames, a.out, features=features, global_desc=gkind, max_features=a.max_features,
                     keyframe_motion=a.keyframe_motion, calibrate=not a.no_calibrate, calib_frames=a.calib_frames,
                     seed=a.seed, threads=a.threads, skip_unposed=skip_unposed, progress=progress,
-                    precision=a.precision,
+                    precision=a.precision, engine=a.engine,
                     max_side=a.local_side)
     m = load_map(out)
     print(f"wrote {out}: {len(m)} keyframes, features {features}, global {gkind}, models {a.precision}, "
@@ -96,6 +98,7 @@ def describe(m) -> str:
              f"cx={intr['cx']:g} cy={intr['cy']:g}",
              f"  depth scale     {h['depth_scale']:g} units per metre",
              f"  precision       {m.precision}" + ("" if h.get("precision") else " (not recorded: built before it was)"),
+             f"  built by engine {h.get('engine') or '(not recorded: built before it was)'}",
              f"  features        {f['backend']} ({f['name']}), dim {f['dim']}{' binary' if f['binary'] else ''}, "
              f"{f['keypoints']} keypoints, {f['valid_points']} with depth, max {f['max_features']}, seen at "
              + (f"{f['max_side']} px" if f.get("max_side") else "the frames' size")
@@ -228,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-calibrate", action="store_true", help="skip the auto-alpha calibration")
     p.add_argument("--calib-frames", type=int, default=40, help="keyframes degraded for the calibration (default 40)")
     p.add_argument("--seed", type=int, default=0, help="seed of the calibration's random choices (default 0)")
+    p.add_argument("--engine", choices=list(ENGINES), default="auto",
+                   help="what runs the ONNX models while the map is built (default auto, as reloc-run --engine; "
+                        "the one it resolves to is recorded in the header)")
     p.set_defaults(fn=cmd_build)
     p = sub.add_parser("calibrate", help="calibrate an existing map's pose reference and gate on its own keyframes",
                        parents=[source_options()])

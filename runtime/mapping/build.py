@@ -93,7 +93,8 @@ class _LocalLists:
 def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail", max_features: int = 2000,
               keyframe_motion: tuple[float, float] | None = None, calibrate: bool = True,
               calib_frames: int = 40, seed: int = 0, threads: int | None = None, skip_unposed: bool = False,
-              progress=None, log=None, precision: str = "fp32", max_side: int | str | None = "auto") -> Path:
+              progress=None, log=None, precision: str = "fp32", max_side: int | str | None = "auto",
+              engine: str = "auto") -> Path:
     """Build a map folder from a frame directory (or an open FrameSource) with camera-to-world poses.
 
     ``features`` names the local backend (xfeat, superpoint, sift, asift, orb), ``global_desc`` the
@@ -105,9 +106,12 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
     learned local features see (None: the frames' size); ``"auto"`` (with ``calibrate``, learned
     features, frames larger than ``resolution.AUTO_SIDE``): the smaller size where the map's own
     keyframes show no loss (``resolution.choose_side``), else the frames' size. ``log``: where the
-    build's notes go (None: the ``rgbd_reloc.mapping`` logger, ``core.log``).
+    build's notes go (None: the ``rgbd_reloc.mapping`` logger, ``core.log``). ``engine`` runs the
+    ONNX models (``inference.onnx_model.resolve_engine``; the one it resolves to is in the header:
+    bf16 rounds the keyframes' descriptors differently from f32).
     """
     from ..features.factory import make_global_descriptors, make_local_extractor
+    from ..inference.onnx_model import resolve_engine
     from ..io.frames import FrameSource, open_frames
     from ..retrieval.alpha import calibrate_alpha, degraded_copies, query_stats
 
@@ -137,14 +141,16 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
     else:
         raise InputError(f"max_side must be a number of pixels, None or 'auto', got {max_side!r}")
     extractor = make_local_extractor(features, max_features=max_features, threads=threads, precision=precision,
-                                     max_side=fixed)
+                                     engine=engine, max_side=fixed)
     small = (make_local_extractor(features, max_features=max_features, threads=threads, precision=precision,
-                                  max_side=trial) if trial else None)
-    g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads, precision=precision, extractor=extractor)
+                                  engine=engine, max_side=trial) if trial else None)
+    g_rgb, g_dep = make_global_descriptors(global_desc, threads=threads, precision=precision, engine=engine,
+                                           extractor=extractor)
     # ``shared``: each extractor's own pass makes the keyframes' RGB descriptors (the map keeps those
     # of the resolution it chooses)
     shared = global_desc == "shared"
-    g_small = (make_global_descriptors(global_desc, threads=threads, precision=precision, extractor=small)[0]
+    g_small = (make_global_descriptors(global_desc, threads=threads, precision=precision, engine=engine,
+                                       extractor=small)[0]
                if shared and small is not None else None)
     sw, sh = SMALL_W, SMALL_H
     small_intr = intr.scaled(sw, sh)
@@ -233,6 +239,7 @@ def build_map(frames, out, features: str = "sift", global_desc: str = "thumbnail
         "intrinsics": intr.to_dict(),
         "depth_scale": float(src.depth_scale),
         "precision": precision,
+        "engine": resolve_engine(engine),
         "features": {"name": extractor.name, "backend": features, "max_features": int(max_features),
                      "max_side": getattr(extractor, "max_side", None),
                      "dim": dim, "binary": bool(binary),

@@ -52,23 +52,29 @@ def _models_tag(features: str, global_desc: str, precision: str = "fp32") -> str
     return h.hexdigest()[:8]
 
 
-def cache_key(frames_root: Path, features: str, global_desc: str, max_features: int, precision: str) -> str:
+def cache_key(frames_root: Path, features: str, global_desc: str, max_features: int, precision: str,
+              engine: str = "auto") -> str:
     """The cache folder's name of a map of these frames and settings: the frames' fingerprint, the
     settings, the models' hash and ``BUILD_RULES``, so that a map is rebuilt once after any of them
-    changes."""
+    changes. An engine that computes in bf16 names itself (its keyframe descriptors round
+    differently); the f32 engines share their maps."""
+    from ..inference.onnx_model import resolve_engine
     p = Path(frames_root)
-    return (f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{precision}-"
+    onnx = features in ("xfeat", "superpoint") or global_desc != "thumbnail"
+    bf16 = "-bf16" if onnx and resolve_engine(engine).endswith("bf16") else ""
+    return (f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{precision}{bf16}-"
             f"{_models_tag(features, global_desc, precision)}-r{BUILD_RULES}")
 
 
 def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_dir: Path,
                 max_features: int = 2000, threads: int | None = None, log=None,
-                precision: str | None = None, bag: dict | None = None) -> Path:
+                precision: str | None = None, bag: dict | None = None, engine: str | None = None) -> Path:
     """A map folder as it is, or a frame directory (or ROS 2 bag) built into a cached map (reused
     when already built).
 
-    A map is built with the ``precision`` ONNX variants (None: fp32); the cache key names the
-    precision and hashes those models, so each precision has its own cached map."""
+    A map is built with the ``precision`` ONNX variants (None: fp32) run by ``engine`` (None:
+    ``auto``); the cache key names the precision (and a bf16 engine) and hashes those models, so
+    each has its own cached map."""
     log = emitter(log, "mapping")
     p = Path(map_arg)
     if (p / "header.json").is_file():
@@ -83,7 +89,8 @@ def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_di
     precision = precision or "fp32"
     if precision not in PRECISIONS:
         raise InputError(f"unknown precision {precision!r}; one of {', '.join(PRECISIONS)}")
-    key = cache_key(p, features, global_desc, max_features, precision)
+    engine = engine or "auto"
+    key = cache_key(p, features, global_desc, max_features, precision, engine)
     out = Path(cache_dir) / key
     if (out / "header.json").is_file():
         try:
@@ -95,4 +102,4 @@ def resolve_map(map_arg, features: str | None, global_desc: str | None, cache_di
     log(f"map: building {out} from {p} ({features}, {global_desc}, {precision}); done once, then cached")
     out.parent.mkdir(parents=True, exist_ok=True)
     return build_map(p, out, features=features, global_desc=global_desc, max_features=max_features,
-                     threads=threads, progress=progress, log=log, precision=precision)
+                     threads=threads, progress=progress, log=log, precision=precision, engine=engine)

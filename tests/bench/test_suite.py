@@ -234,6 +234,24 @@ def test_bench_suite_runs_another_precision_apart(suite, tmp_path, capsys):
     assert "-int8-" in built.name and load_map(built).precision == "int8"
 
 
+def test_bench_suite_runs_another_engine_apart(suite, tmp_path, capsys):
+    """--engine onnxruntime: the maps are built and the queries run by onnxruntime, into run
+    folders named with the engine, so that an `auto` run into the same --out does not resume them."""
+    rc = bench_main(["suite", str(suite), "--protocols", "desk-fast", "--configs", "default", "--limit", "2",
+                     "--engine", "onnxruntime", "--threads", "1", "--cache-dir", str(tmp_path / "cache"),
+                     "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "rows.json")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "engine onnxruntime;" in out
+    info = json.loads((tmp_path / "rows.json").read_text())
+    (row,) = info["suite"]
+    assert info["engines"] == ["onnxruntime"] and row["engine"] == "onnxruntime" and row["queries"] == 2
+    run = tmp_path / "runs" / "desk-fast" / "default-alpha-auto-onnxruntime"
+    assert Path(row["out"]) == run and json.loads((run / "run.json").read_text())["engine"] == "onnxruntime"
+    (built,) = [p for p in (tmp_path / "cache").iterdir() if (p / "header.json").is_file()]
+    assert load_map(built).header["engine"] == "onnxruntime"
+
+
 def test_bench_suite_runs_other_local_features_apart(suite, tmp_path, capsys):
     """--features sift: the maps are built with SIFT (the queries use the map's), into run folders
     named with the backend."""

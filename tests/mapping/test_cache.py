@@ -56,3 +56,19 @@ def test_a_map_of_older_rules_is_used_with_a_warning(kitchen_dir, tmp_path, capl
     assert len(warned) == 1 and f"build rules 1 < {BUILD_RULES}" in warned[0] and "reloc-map build" in warned[0]
     assert loc.map.header.get("build_rules") is None                  # still a map that localizes
     loc.close()
+
+
+def test_a_bf16_engine_has_maps_of_its_own_and_the_header_names_the_engine(kitchen_dir, tmp_path):
+    """bf16 rounds the keyframes' descriptors otherwise than f32 (BENCHMARKS.md "Session 21"), so a
+    map built by a bf16 engine is cached apart; the f32 engines share theirs, and a map without ONNX
+    models is the same for every engine. The header records the engine that built the map."""
+    frames = _frames(kitchen_dir, tmp_path / "frames")
+    key = lambda f, g, e: map_cache.cache_key(frames, f, g, 300, "fp32", e)  # noqa: E731
+    assert key("xfeat", "thumbnail", "openvino-bf16") != key("xfeat", "thumbnail", "openvino")
+    assert key("sift", "hybrid", "openvino-bf16").split("-fp32")[1].startswith("-bf16")
+    assert key("xfeat", "hybrid", "openvino") == key("xfeat", "hybrid", "onnxruntime")
+    assert key("sift", "thumbnail", "openvino-bf16") == key("sift", "thumbnail", "onnxruntime")
+    cache = tmp_path / "cache"
+    built = resolve_map(frames, "xfeat", "thumbnail", cache, max_features=300, engine="onnxruntime")
+    assert load_map(built).header["engine"] == "onnxruntime"
+    assert built.name == key("xfeat", "thumbnail", "onnxruntime")
