@@ -34,15 +34,20 @@ def _fingerprint(root: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def _model_kinds(features: str, global_desc: str) -> list[str]:
+    """The ONNX model kinds a map of these settings is built with (none for OpenCV features with
+    thumbnail retrieval)."""
+    return ([features] if features in ("xfeat", "superpoint") else []) + \
+        {"netvlad": ["global-rgb", "global-depth"], "hybrid": ["global-rgb"],
+         "shared": ["global-rgb-head"]}.get(global_desc, [])
+
+
 def _models_tag(features: str, global_desc: str, precision: str = "fp32") -> str:
     """Short hash of the installed ONNX models (of this precision) a map of these settings is built
     with, so that a cached map is rebuilt, not refused, after the models change."""
     from ..inference.onnx_model import default_model_path, sha256_file
-    kinds = ([features] if features in ("xfeat", "superpoint") else []) + \
-        {"netvlad": ["global-rgb", "global-depth"], "hybrid": ["global-rgb"],
-         "shared": ["global-rgb-head"]}.get(global_desc, [])
     h = hashlib.sha256()
-    for kind in kinds:
+    for kind in _model_kinds(features, global_desc):
         try:
             # the global head is fp32 at every precision (it reads the local model's float output)
             prec = "fp32" if kind == "global-rgb-head" else precision
@@ -60,8 +65,7 @@ def cache_key(frames_root: Path, features: str, global_desc: str, max_features: 
     differently); the f32 engines share their maps."""
     from ..inference.onnx_model import resolve_engine
     p = Path(frames_root)
-    onnx = features in ("xfeat", "superpoint") or global_desc != "thumbnail"
-    bf16 = "-bf16" if onnx and resolve_engine(engine).endswith("bf16") else ""
+    bf16 = "-bf16" if _model_kinds(features, global_desc) and resolve_engine(engine).endswith("bf16") else ""
     return (f"{p.resolve().name}-{_fingerprint(p)}-{features}-{global_desc}-{max_features}-{precision}{bf16}-"
             f"{_models_tag(features, global_desc, precision)}-r{BUILD_RULES}")
 

@@ -215,57 +215,51 @@ def test_bench_suite_runs_both_configs(suite, tmp_path, capsys):
     assert len(status) - status.count("refused") == direct["reported_count"]
 
 
+def _suite_apart(suite, tmp_path, capsys, *option):
+    """``reloc-bench suite`` on two desk-fast queries with the defaults and ``option``: what it
+    printed, its JSON, its one row and the one map it built."""
+    rc = bench_main(["suite", str(suite), "--protocols", "desk-fast", "--configs", "default", "--limit", "2",
+                     *option, "--threads", "1", "--cache-dir", str(tmp_path / "cache"),
+                     "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "rows.json")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    info = json.loads((tmp_path / "rows.json").read_text())
+    (row,) = info["suite"]
+    assert row["queries"] == 2
+    (built,) = [p for p in (tmp_path / "cache").iterdir() if (p / "header.json").is_file()]
+    return out, info, row, built
+
+
 def test_bench_suite_runs_another_precision_apart(suite, tmp_path, capsys):
     """--precision int8: the maps are built with the int8 models and the queries run by them, into
     run folders named with the precision, so that a later fp32 run into the same --out does not
     resume them."""
-    rc = bench_main(["suite", str(suite), "--protocols", "desk-fast", "--configs", "default", "--limit", "2",
-                     "--precision", "int8", "--threads", "1", "--cache-dir", str(tmp_path / "cache"),
-                     "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "rows.json")])
-    out = capsys.readouterr().out
-    assert rc == 0, out
+    out, info, row, built = _suite_apart(suite, tmp_path, capsys, "--precision", "int8")
     assert "models int8" in out
-    info = json.loads((tmp_path / "rows.json").read_text())
-    (row,) = info["suite"]
-    assert info["precision"] == "int8" and row["models"] == "int8" and row["queries"] == 2
+    assert info["precision"] == "int8" and row["models"] == "int8"
     run = tmp_path / "runs" / "desk-fast" / "default-alpha-auto-int8"
     assert Path(row["out"]) == run and json.loads((run / "run.json").read_text())["precision"] == "int8"
-    (built,) = [p for p in (tmp_path / "cache").iterdir() if (p / "header.json").is_file()]
     assert "-int8-" in built.name and load_map(built).precision == "int8"
 
 
 def test_bench_suite_runs_another_engine_apart(suite, tmp_path, capsys):
     """--engine onnxruntime: the maps are built and the queries run by onnxruntime, into run
     folders named with the engine, so that an `auto` run into the same --out does not resume them."""
-    rc = bench_main(["suite", str(suite), "--protocols", "desk-fast", "--configs", "default", "--limit", "2",
-                     "--engine", "onnxruntime", "--threads", "1", "--cache-dir", str(tmp_path / "cache"),
-                     "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "rows.json")])
-    out = capsys.readouterr().out
-    assert rc == 0, out
+    out, info, row, built = _suite_apart(suite, tmp_path, capsys, "--engine", "onnxruntime")
     assert "engine onnxruntime;" in out
-    info = json.loads((tmp_path / "rows.json").read_text())
-    (row,) = info["suite"]
-    assert info["engines"] == ["onnxruntime"] and row["engine"] == "onnxruntime" and row["queries"] == 2
+    assert info["engines"] == ["onnxruntime"] and row["engine"] == "onnxruntime"
     run = tmp_path / "runs" / "desk-fast" / "default-alpha-auto-onnxruntime"
     assert Path(row["out"]) == run and json.loads((run / "run.json").read_text())["engine"] == "onnxruntime"
-    (built,) = [p for p in (tmp_path / "cache").iterdir() if (p / "header.json").is_file()]
     assert load_map(built).header["engine"] == "onnxruntime"
 
 
 def test_bench_suite_runs_other_local_features_apart(suite, tmp_path, capsys):
     """--features sift: the maps are built with SIFT (the queries use the map's), into run folders
     named with the backend."""
-    rc = bench_main(["suite", str(suite), "--protocols", "desk-fast", "--configs", "default", "--limit", "2",
-                     "--features", "sift", "--threads", "1", "--cache-dir", str(tmp_path / "cache"),
-                     "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "rows.json")])
-    out = capsys.readouterr().out
-    assert rc == 0, out
+    out, info, row, built = _suite_apart(suite, tmp_path, capsys, "--features", "sift")
     assert "local features sift" in out
-    info = json.loads((tmp_path / "rows.json").read_text())
-    (row,) = info["suite"]
-    assert info["features"] == "sift" and row["features"] == "sift" and row["queries"] == 2
+    assert info["features"] == "sift" and row["features"] == "sift"
     assert Path(row["out"]) == tmp_path / "runs" / "desk-fast" / "default-alpha-auto-sift"
-    (built,) = [p for p in (tmp_path / "cache").iterdir() if (p / "header.json").is_file()]
     assert load_map(built).header["features"]["backend"] == "sift"
 
 
