@@ -130,7 +130,10 @@ def test_ransac_iteration_count():
 @settings(max_examples=100, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), outlier_ratio=st.floats(0.0, 0.7), n=st.integers(60, 400))
 def test_ransac_kabsch_recovers_pose_under_noise_and_outliers(seed, outlier_ratio, n):
-    """Random rigid motion, 5 mm Gaussian noise, up to 70 % outliers: within 1 cm and 0.5 deg."""
+    """Random rigid motion, 5 mm Gaussian noise, up to 70 % outliers: the pose of the least-squares
+    fit on the true correspondences alone (the best these points allow; with 60 points and 70 %
+    outliers, 19 correspondences, that fit itself can be 1.3 cm off at the camera centre) within
+    5 mm and 0.1 deg, and within 3 cm and 1 deg of the truth."""
     rng = np.random.default_rng(seed)
     T = random_pose(rng)
     P = rng.uniform([-2, -1.5, 0.5], [2, 1.5, 5.0], size=(n, 3))   # a room-sized cloud in a camera frame
@@ -141,11 +144,14 @@ def test_ransac_kabsch_recovers_pose_under_noise_and_outliers(seed, outlier_rati
     res = ransac_kabsch(P, Q, threshold=0.03, confidence=0.999, seed=seed)
     assert res is not None
     T_est = res.T
-    assert translation_error(T_est, T) < 0.01
-    assert rotation_error_deg(T_est, T) < 0.5
-    # Nearly every true correspondence is an inlier; few wrong ones slip in.
     truth = np.ones(n, bool)
     truth[out] = False
+    R, t = geometry.kabsch(P[truth], Q[truth])
+    T_fit = np.eye(4)
+    T_fit[:3, :3], T_fit[:3, 3] = R, t
+    assert translation_error(T_est, T_fit) < 0.005 and rotation_error_deg(T_est, T_fit) < 0.1
+    assert translation_error(T_est, T) < 0.03 and rotation_error_deg(T_est, T) < 1.0
+    # Nearly every true correspondence is an inlier; few wrong ones slip in.
     assert (res.inliers & truth).sum() >= 0.9 * truth.sum()
 
 
