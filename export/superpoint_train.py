@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -53,6 +54,7 @@ class SPConfig:
     steps: int = 5000
     batch: int = 16
     lr: float = 1e-3
+    lr_end: float | None = None     # the learning rate falls from lr to this by a half cosine; None: constant
     seed: int = 0
     log_every: int = 50
     eval_every: int = 500
@@ -69,8 +71,8 @@ class SPConfig:
 PRESETS = {
     "cpu": {
         "magicpoint": SPConfig(steps=2500, batch=16),
-        "adapt": SPConfig(homographies=48, images=1200, rgbd_pairs=True),
-        "superpoint": SPConfig(steps=4000, batch=8),
+        "adapt": SPConfig(homographies=48, images=4800, rgbd_pairs=True),
+        "superpoint": SPConfig(steps=6000, batch=8, lr_end=1e-5),
     },
     # the paper's network and scale (MagicPoint 200k iterations; SuperPoint at 240x320), for a GPU
     "full": {
@@ -96,9 +98,21 @@ def stage_config(stage: str, conf: str = "cpu", **changes) -> SPConfig:
     for k in ("steps", "batch", "homographies", "images", "eval_images"):
         if int(getattr(c, k)) < 1:
             raise ValueError(f"{k} must be at least 1, got {getattr(c, k)}")
+    if c.lr_end is not None and not 0.0 <= c.lr_end <= c.lr:
+        raise ValueError(f"lr_end must lie in [0, lr={c.lr}], got {c.lr_end}")
     if not 0.0 <= c.rgbd_share <= 1.0:
         raise ValueError(f"rgbd_share must lie in [0, 1], got {c.rgbd_share}")
     return c
+
+
+def learning_rate(c: SPConfig, step: int) -> float:
+    """The rate of optimiser step ``step`` (0-based): ``lr`` throughout, or with ``lr_end`` a half
+    cosine from ``lr`` at step 0 to ``lr_end`` at the last step. A function of the step and the
+    configured steps alone, so a run resumed with the same ``--steps`` continues its schedule."""
+    if c.lr_end is None or c.steps < 2:
+        return c.lr
+    t = min(max(step / (c.steps - 1), 0.0), 1.0)
+    return c.lr_end + 0.5 * (c.lr - c.lr_end) * (1.0 + math.cos(math.pi * t))
 
 
 # -- data ------------------------------------------------------------------------------------
@@ -263,13 +277,15 @@ def _train_loop(stage: str, out: Path, c: SPConfig, conf: str, net: SuperPoint, 
         loss, parts = loss_fn(net, batch, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        for g in opt.param_groups:
+            g["lr"] = learning_rate(c, step)
         opt.step()
         for k, v in {"loss": float(loss.detach()), **parts}.items():
             acc.setdefault(k, []).append(v)
         done = step + 1
         if done % c.log_every == 0 or done == c.steps:
             entry = {"step": done, **{k: round(float(np.mean(v)), 5) for k, v in acc.items()},
-                     "seconds": round(time.time() - t0, 1)}
+                     "lr": float(f"{learning_rate(c, step):.4g}"), "seconds": round(time.time() - t0, 1)}
             acc = {}
             if done % c.eval_every == 0 or done == c.steps:
                 entry.update(eval_fn(net))
@@ -515,7 +531,11 @@ def add_command(sub) -> None:
                    help="superpoint: start from this checkpoint (default: the detector the labels were made with)")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the conf's)")
     p.add_argument("--batch", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--lr", type=float, default=None, help="the (starting) learning rate (default: the conf's)")
+    p.add_argument("--lr-end", type=float, default=None,
+                   help="let the rate fall from --lr to this by a half cosine over the steps (default: "
+                        "the conf's; cpu's superpoint stage falls to 1e-5, the others keep --lr; "
+                        "equal to --lr: constant)")
     p.add_argument("--images", type=int, default=None, help="adapt: images to label")
     p.add_argument("--homographies", type=int, default=None, help="adapt: warps per image")
     p.add_argument("--rgbd-pairs", action=argparse.BooleanOptionalAction, default=None,
@@ -535,8 +555,8 @@ def add_command(sub) -> None:
 def _cmd(a) -> Path:
     if a.threads:
         torch.set_num_threads(a.threads)
-    c = stage_config(a.stage, a.conf, steps=a.steps, batch=a.batch, lr=a.lr, images=a.images,
-                     homographies=a.homographies, height=a.height, width=a.width, seed=a.seed,
+    c = stage_config(a.stage, a.conf, steps=a.steps, batch=a.batch, lr=a.lr, lr_end=a.lr_end,
+                     images=a.images, homographies=a.homographies, height=a.height, width=a.width, seed=a.seed,
                      rgbd_pairs=a.rgbd_pairs, rgbd_share=a.rgbd_share)
     if a.stage == "magicpoint":
         return train_magicpoint(a.out, c, a.conf, resume=a.resume)

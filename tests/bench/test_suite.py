@@ -313,27 +313,29 @@ def test_covariance_covers_the_suite_errors(suite_rows):
 
 def test_superpoint_poses_at_a_low_inlier_ratio_are_reported(suite, tmp_path):
     """The gate's inlier ratio measures the descriptor as much as the pose: with the project's
-    SuperPoint, ci-suite room queries of several walks have 0.05-0.10 of their matched query
-    keypoints among the inliers, and their feature poses are right; a gate at the 0.10 of before
-    session 16 refused every one of them (BENCHMARKS.md "Session 16"). Which queries fall in that
-    band moves with the engine's precision (bf16 where the CPU has it), so every query of the three
-    walks is tried and the band's poses are counted."""
+    SuperPoint, ci-suite desk and room queries of several walks have 0.05-0.10 of their matched
+    query keypoints among the inliers, and their feature poses are right; a gate at the 0.10 of
+    before session 16 refused every one of them (BENCHMARKS.md "Session 16", "Session 22"). Which
+    queries fall in that band moves with the engine's precision (bf16 where the CPU has it) and
+    with the model, so every query of the two scales' six walks is tried and the band's poses are
+    counted."""
     import rgbd_reloc.runtime as rt
     from rgbd_reloc.runtime.pose.config import PoseConfig
     from tolerances import SUCCESS_DEG, SUCCESS_M
-    path = rt.build_map(suite / "room" / "map", tmp_path / "room-sp.map", features="superpoint",
-                        global_desc="hybrid", log=lambda m: None)
-    loc = rt.Localizer.from_map(path)
     low = []
-    try:
-        for walk in ("loop", "fast", "rotation"):
-            for fr in open_frames(suite / "room" / f"query-{walk}"):
-                r = loc.localize(*fr.rgbd(), fr.intrinsics)
-                if r.ok and r.method == "kabsch" and r.decision["inlier_ratio"] < 0.10:
-                    assert r.decision["inlier_ratio"] >= PoseConfig().min_inlier_ratio, (walk, fr.name, r.decision)
-                    low.append((walk, fr.name, g.translation_error(r.pose, fr.pose),
-                                g.rotation_error_deg(r.pose, fr.pose)))
-    finally:
-        loc.close()
+    for scale in ("desk", "room"):
+        path = rt.build_map(suite / scale / "map", tmp_path / f"{scale}-sp.map", features="superpoint",
+                            global_desc="hybrid", log=lambda m: None)
+        loc = rt.Localizer.from_map(path)
+        try:
+            for walk in ("loop", "fast", "rotation"):
+                for fr in open_frames(suite / scale / f"query-{walk}"):
+                    r = loc.localize(*fr.rgbd(), fr.intrinsics)
+                    if r.ok and r.method == "kabsch" and r.decision["inlier_ratio"] < 0.10:
+                        assert r.decision["inlier_ratio"] >= PoseConfig().min_inlier_ratio, (walk, fr.name, r.decision)
+                        low.append((f"{scale}-{walk}", fr.name, g.translation_error(r.pose, fr.pose),
+                                    g.rotation_error_deg(r.pose, fr.pose)))
+        finally:
+            loc.close()
     assert len(low) >= 3 and len({w for w, *_ in low}) >= 2, low
     assert all(t < SUCCESS_M and d < SUCCESS_DEG for _, _, t, d in low), low

@@ -15,8 +15,8 @@ from rgbd_reloc.export.homography import sample_homography, warp_image, warp_poi
 from rgbd_reloc.export.keypoint_eval import evaluate, pair_scores, project_with_depth
 from rgbd_reloc.export.shapes import KINDS, draw_shape
 from rgbd_reloc.export.superpoint import SuperPoint, load_superpoint
-from rgbd_reloc.export.superpoint_train import (adapt, read_checkpoint, read_labels, stage_config,
-                                                train_magicpoint)
+from rgbd_reloc.export.superpoint_train import (adapt, learning_rate, read_checkpoint, read_labels,
+                                                stage_config, train_magicpoint)
 from rgbd_reloc.export.train import main as train_main
 from rgbd_reloc.export.xfeat import depth_to_space
 from rgbd_reloc.runtime.features.base import Features
@@ -112,6 +112,39 @@ def test_magicpoint_resumes_exactly(tmp_path):
     ck2 = train_magicpoint(tmp_path / "c", stage_config("magicpoint", "cpu", steps=20, **kw), **QUIET)
     s2 = read_checkpoint(ck2)
     assert all(torch.equal(sa["state_dict"][k], s2["state_dict"][k]) for k in sa["state_dict"])
+
+
+def test_a_falling_learning_rate_is_followed_and_resumed_exactly(tmp_path):
+    """--lr-end: a half cosine from lr at the first step to lr_end at the last, the rate each step
+    used in the log, and a run stopped part way and resumed ends with the straight run's weights."""
+    c = stage_config("magicpoint", "cpu", steps=20, batch=4, lr=1e-3, lr_end=1e-5, log_every=5,
+                     eval_every=20, save_every=5, eval_images=8)
+    rates = [learning_rate(c, s) for s in range(20)]
+    assert rates[0] == pytest.approx(1e-3) and rates[-1] == pytest.approx(1e-5)
+    assert all(a > b for a, b in zip(rates, rates[1:]))
+    assert rates[10] == pytest.approx(1e-5 + 0.5 * (1e-3 - 1e-5) * (1 + np.cos(np.pi * 10 / 19)))
+    assert learning_rate(stage_config("magicpoint", "cpu", lr=2e-3), 999) == 2e-3   # constant without lr_end
+    with pytest.raises(ValueError, match="lr_end"):
+        stage_config("magicpoint", "cpu", lr=1e-3, lr_end=2e-3)
+    torch.set_num_threads(1)
+    ck = train_magicpoint(tmp_path / "a", c, **QUIET)
+    log = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert [e["lr"] for e in log if "lr" in e] == [float(f"{rates[s - 1]:.4g}") for s in (5, 10, 15, 20)]
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_15(msg):              # the run dies at step 15, before its checkpoint: step 10 is the last
+        if '"step": 15' in msg:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train_magicpoint(tmp_path / "b", c, log=stop_at_15)
+    assert read_checkpoint(tmp_path / "b" / "checkpoint.pt")["step"] == 10
+    ckb = train_magicpoint(tmp_path / "b", c, resume=True, **QUIET)
+    sa, sb = read_checkpoint(ck), read_checkpoint(ckb)
+    assert all(torch.equal(sa["state_dict"][k], sb["state_dict"][k]) for k in sa["state_dict"])
+    assert sb["optimizer"]["param_groups"][0]["lr"] == pytest.approx(1e-5)
 
 
 @pytest.fixture(scope="module")
