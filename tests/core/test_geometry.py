@@ -130,10 +130,10 @@ def test_ransac_iteration_count():
 @settings(max_examples=100, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), outlier_ratio=st.floats(0.0, 0.7), n=st.integers(60, 400))
 def test_ransac_kabsch_recovers_pose_under_noise_and_outliers(seed, outlier_ratio, n):
-    """Random rigid motion, 5 mm Gaussian noise, up to 70 % outliers: the pose of the least-squares
-    fit on the true correspondences alone (the best these points allow; with 60 points and 70 %
-    outliers, 19 correspondences, that fit itself can be 1.3 cm off at the camera centre) within
-    5 mm and 0.1 deg, and within 3 cm and 1 deg of the truth."""
+    """Random rigid motion, 5 mm Gaussian noise, up to 70 % outliers: within 5 mm and 0.1 deg of the
+    least-squares fit on the true correspondences alone (the best these points allow; where few
+    of them are left, that fit is itself off by more than the noise at the camera centre, far
+    from the points' centroid), and within 3 cm and 1 deg of the truth."""
     rng = np.random.default_rng(seed)
     T = random_pose(rng)
     P = rng.uniform([-2, -1.5, 0.5], [2, 1.5, 5.0], size=(n, 3))   # a room-sized cloud in a camera frame
