@@ -24,6 +24,11 @@ from rgbd_reloc.runtime.features.base import Features
 QUIET = dict(log=lambda *a: None)
 
 
+def same_weights(a: dict, b: dict) -> bool:
+    """Two checkpoints (``read_checkpoint``) hold bit-equal weights."""
+    return all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+
+
 def test_shapes_label_only_visible_structure():
     rng = np.random.default_rng(0)
     for kind in KINDS:
@@ -107,11 +112,11 @@ def test_magicpoint_resumes_exactly(tmp_path):
     ckb = train_magicpoint(tmp_path / "b", stage_config("magicpoint", "cpu", steps=20, **kw), resume=True, **QUIET)
     sa, sb = read_checkpoint(ck), read_checkpoint(ckb)
     assert sa["step"] == sb["step"] == 20
-    assert all(torch.equal(sa["state_dict"][k], sb["state_dict"][k]) for k in sa["state_dict"])
+    assert same_weights(sa, sb)
     # and the run is the seed's: a second straight run has the same weights
     ck2 = train_magicpoint(tmp_path / "c", stage_config("magicpoint", "cpu", steps=20, **kw), **QUIET)
     s2 = read_checkpoint(ck2)
-    assert all(torch.equal(sa["state_dict"][k], s2["state_dict"][k]) for k in sa["state_dict"])
+    assert same_weights(sa, s2)
 
 
 def test_a_falling_learning_rate_is_followed_and_resumed_exactly(tmp_path):
@@ -143,7 +148,7 @@ def test_a_falling_learning_rate_is_followed_and_resumed_exactly(tmp_path):
     assert read_checkpoint(tmp_path / "b" / "checkpoint.pt")["step"] == 10
     ckb = train_magicpoint(tmp_path / "b", c, resume=True, **QUIET)
     sa, sb = read_checkpoint(ck), read_checkpoint(ckb)
-    assert all(torch.equal(sa["state_dict"][k], sb["state_dict"][k]) for k in sa["state_dict"])
+    assert same_weights(sa, sb)
     assert sb["optimizer"]["param_groups"][0]["lr"] == pytest.approx(1e-5)
 
 
