@@ -578,6 +578,8 @@ def _decision(est, conf: PoseConfig) -> dict:
         d["colour"] = det["colour"]
     if est.method in ("kabsch", "pnp") and est.T_attempt is not None:   # the share the gate tested
         d["inlier_ratio"] = float(est.inlier_ratio)
+    if det.get("rival") is not None:    # the strongest pose elsewhere of one keyframe's matches
+        d["rival"] = dict(det["rival"])
     if "depth_fitness" in det:          # the depth check of a feature pose (the gate's evidence)
         d["depth_check"] = {"fitness": float(det["depth_fitness"]), "violation": float(det["depth_violation"])}
     if est.method == "icp":

@@ -59,6 +59,16 @@ class PoseConfig:
     pnp_max_rmse_px: float = 3.0
     max_keyframe_distance: float = 1.5   # metres from the nearest supporting keyframe
     max_keyframe_angle: float = 60.0     # degrees from the nearest supporting keyframe
+    # a 3D-3D pose is refused as ambiguous where one candidate keyframe's matches alone give a
+    # pose elsewhere (farther than rival_distance, metres at ref_depth, or rival_angle degrees)
+    # with at least this share of its unique inliers and the query depth fits there too
+    # (``estimate._rival``; the depth check's bounds): a ratio of counts, free of the scene's
+    # scale, chosen on the suite and the kitchen with three local-feature models (BENCHMARKS.md
+    # "Session 23"). 0: not looked for
+    max_rival_ratio: float = 0.7
+    # ten RANSAC thresholds: two poses farther apart than this are two places, not one pose's noise
+    rival_distance: float = 0.3
+    rival_angle: float = 10.0
     # "full": every test below; "inliers": the inlier count alone (the plain baseline, ``pose_preset``)
     gate: str = "full"
     depth_check: bool = True             # also test the query depth against the keyframes' depth
@@ -114,7 +124,7 @@ class PoseConfig:
 
 
 # The PoseConfig fields that are lengths in metres at ``PoseConfig.ref_depth`` (see ``for_query``).
-POSE_LENGTHS = ("threshold", "max_rmse", "max_keyframe_distance")
+POSE_LENGTHS = ("threshold", "max_rmse", "max_keyframe_distance", "rival_distance")
 
 
 def scaled(conf: PoseConfig, s: float) -> PoseConfig:

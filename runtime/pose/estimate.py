@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -38,10 +38,12 @@ from ..core.geometry import (
     inv_se3,
     lift_keypoints,
     project,
+    ransac_iterations,
     ransac_kabsch,
     rotation_error_deg,
     se3,
     transform,
+    translation_error,
 )
 from ..features.base import Features
 from .config import PoseConfig, for_query
@@ -402,6 +404,25 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if "pnp" in conf.refine and inl.sum() >= 6:
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
     counted = _inlier_stats(T, inl, qi, Xw, method, lifted, conf)
+    rival = None
+    if (conf.max_rival_ratio > 0 and conf.gate == "full" and method == "kabsch" and solved is None
+            and not _count_refusal(counted, rmse, method, conf)):
+        rival = _rival(T, inl, qi, Xw, ci, lifted, cands, counted.uniq, conf, query_depth, intr, scene)
+        t2 = _add_ms(timings, "rival", t2)
+    if rival is not None and not rival.get("ruled_out"):
+        # another place explains the colour's matches almost as well, and the depth cannot tell
+        # them apart either: neither is trusted
+        est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
+                    counted=counted, check_depth=False)
+        est.ok, est.T_wc, est.information = False, None, None
+        depth = (f"; the depth fits there too (fitness {rival['fitness']:.2f}, free-space violation "
+                 f"{rival['violation']:.2f})" if "fitness" in rival else "")
+        est.reason = (f"ambiguous: keyframe {rival['keyframe']}'s matches alone put the camera elsewhere "
+                      f"({rival['distance']:.2f} m, {rival['angle']:.0f} deg away) with {rival['inliers']} inliers "
+                      f"({rival['ratio']:.2f} of {counted.uniq} >= {conf.max_rival_ratio:.2f}){depth}")
+        est.details["rival"] = rival
+        est.details["early_exit"] = 0
+        return est
     if _count_refusal(counted, rmse, method, conf):
         # refused whatever the depth says (the counts, the spread and the residual do not change
         # with the depth refinement): neither the refinement nor the depth check runs
@@ -445,6 +466,8 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
                 T_check=T_depth, refined=bool(refined.get("icp_refined")), counted=counted)
     est.details.update(refined)
+    if rival is not None:
+        est.details["rival"] = rival
     if est.ok and refined.get("disagree") and conf.disagreement == "refuse":
         # no pose fits both the colour's keypoints and the depth: neither is trusted on its own
         est.ok, est.T_wc, est.information = False, None, None
@@ -454,6 +477,52 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     est.disagreement = refined.get("icp_delta")
     est.details["early_exit"] = int(solved is not None)
     return est
+
+
+def _rival(T, inl, qi, Xw, ci, lifted, cands, uniq: int, conf: PoseConfig, query_depth=None, intr=None,
+           scene: DepthQuery | None = None) -> dict | None:
+    """A pose elsewhere that one candidate keyframe's matches alone support with at least
+    ``max_rival_ratio`` of T's ``uniq`` unique inlier keypoints, as {"keyframe", "inliers",
+    "ratio" (over ``uniq``), "distance", "angle"[, "fitness", "violation", "ruled_out"]} (the
+    strongest found), or None.
+
+    Pooled matches of several keyframes can gather at a repeated structure's copy (a room's two
+    symmetric halves) as many inliers as at the query's place; a rival of comparable count says the
+    colour cannot tell the two apart. Each keyframe that gave T under a quarter of its inliers is
+    searched by RANSAC-Kabsch alone, for as many iterations as finding such a rival among its
+    matches needs (99 %; a keyframe with fewer matches than the rival count is not searched); a
+    pose within ``rival_distance`` and ``rival_angle`` of T is T's place, not a rival. With the
+    depth check on and the query's depth usable, the rival is tested as the gate tests a pose
+    (``depth_evidence``: fitness and free-space violation at the rival's pose); one the depth
+    refuses is ``ruled_out``: the depth tells the places apart where the colour cannot."""
+    need = max(int(math.ceil(conf.max_rival_ratio * uniq)), conf.min_inliers)
+    Pq, vq = lifted[0][qi], lifted[1][qi]
+    own = np.bincount(ci[inl], minlength=len(cands))
+    best, T_best = None, None
+    for g in np.unique(ci):
+        m = vq & (ci == g)
+        k = int(m.sum())
+        if k < need or own[g] >= 0.25 * inl.sum():
+            continue
+        its = int(min(math.ceil(ransac_iterations(need / k, 0.99)), conf.max_iterations))
+        T2, inl2, _ = _solve_kabsch(Pq[m], Xw[m], replace(conf, max_iterations=its))
+        if T2 is None:
+            continue
+        n2 = int(len(np.unique(qi[m][inl2])))
+        d, a = translation_error(T2, T), rotation_error_deg(T2, T)
+        if n2 < need or (d <= conf.rival_distance and a <= conf.rival_angle):
+            continue
+        if best is None or n2 > best["inliers"]:
+            best = {"keyframe": cands[int(g)].name, "inliers": n2, "ratio": round(n2 / max(uniq, 1), 4),
+                    "distance": round(float(d), 4), "angle": round(float(a), 2)}
+            T_best = T2
+    if best is not None and conf.depth_check and scene is not None and scene.usable:
+        dev = depth_evidence(query_depth, intr, cands, T_best, conf.icp, scene=scene)
+        if dev is not None:
+            best.update(fitness=round(float(dev["fitness"]), 4), violation=round(float(dev["violation"]), 4),
+                        ruled_out=bool(dev["fitness"] < conf.min_depth_fitness
+                                       or dev["violation"] > conf.max_depth_violation))
+    return best
 
 
 def colour_rotation(T_wc: np.ndarray, Xw: np.ndarray, uv: np.ndarray, intr: Intrinsics,

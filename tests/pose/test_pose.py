@@ -384,3 +384,44 @@ def test_the_colour_vetoes_a_depth_only_pose_turned_away_from_it(setup):
     assert _colour_contradicts(flipped, feat, q.intrinsics, replace(conf, depth_only_colour_in_view=0.0)) == ""
     # a feature attempt under the gate's inlier count is no evidence against it
     assert _colour_contradicts(flipped, feat, q.intrinsics, replace(conf, min_inliers=feat.inliers + 1)) == ""
+
+
+def _moved_copy(view: KeyframeView, M: np.ndarray, name: str) -> KeyframeView:
+    """``view`` as a copy of its place elsewhere: the same image, its pose and points moved by M
+    (a repeated structure: the same keypoints and depth at another place of the map)."""
+    return KeyframeView(name, M @ view.T_wc, view.features, transform(M, view.points_w), view.valid,
+                        view.depth, view.depth_intrinsics)
+
+
+def test_a_copy_of_the_place_elsewhere_makes_the_pose_ambiguous(setup):
+    """Two candidates of the query's place and a copy of a third 2 m away and turned 162 degrees (a
+    room's symmetric half): whichever place the pooled matches gather at, one keyframe's matches
+    alone put the camera at the other with about as many inliers, and the pose is refused as
+    ambiguous with the rival's figures; without the copy no rival comes near, and
+    ``max_rival_ratio`` 0 looks for none."""
+    q = setup["query"]
+    M = se3(rotvec_to_R(np.array([0.0, np.pi * 0.9, 0.0])), np.array([2.0, 0.0, 0.5]))
+    cands = [setup["near"][0], setup["near"][2], _moved_copy(setup["near"][1], M, "copy")]
+    conf = PoseConfig(method="features", early_inliers=0)
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, cands, conf)
+    assert not est.ok and est.T_wc is None and est.reason.startswith("ambiguous: keyframe"), est.reason
+    r = est.details["rival"]
+    assert r["ratio"] >= conf.max_rival_ratio and r["angle"] > 100 and r["distance"] > 1.0
+    assert r["keyframe"] in {c.name for c in cands}
+    assert r["fitness"] >= conf.min_depth_fitness and not r["ruled_out"]   # the depth fits the copy too
+    # the same candidates with the rival not looked for: a pose is reported, at one of the places
+    off = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, cands, replace(conf, max_rival_ratio=0.0))
+    assert off.ok and "rival" not in off.details
+    # a copy whose depth differs (its surfaces 1.5 times as far): the depth tells the places apart,
+    # the rival is ruled out and the pose at the query's place reported
+    c = cands[2]
+    deeper = KeyframeView(c.name, c.T_wc, c.features, c.points_w, c.valid, np.asarray(c.depth) * 1.5,
+                          c.depth_intrinsics)
+    told = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, cands[:2] + [deeper], conf)
+    assert told.ok and told.details["rival"]["ruled_out"], told.reason
+    te, re = _err(told.T_wc, q.pose)
+    assert te < 0.05 and re < 3.0
+    # the query's own place alone: any rival is far weaker than the pose
+    near = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, setup["near"], conf)
+    assert near.ok, near.reason
+    assert near.details.get("rival") is None or near.details["rival"]["ratio"] < 0.5 * conf.max_rival_ratio
