@@ -5,7 +5,7 @@ drawn as the paper does (a centred patch, scaled, rotated, translated and with p
 jitter of its corners, kept inside the image) and then stretched onto the whole frame: the warped
 image shows a quadrilateral of the source, with no border outside it, so that every pixel of the
 warp has a source. ``photometric(rng, gray)``: brightness, contrast, Gaussian noise, speckle,
-a shade and motion blur, each drawn per image.
+a shade and motion blur (``motion_blur``, streaks up to ``max_blur`` pixels), each drawn per image.
 """
 from __future__ import annotations
 
@@ -68,8 +68,20 @@ def inside(pts: np.ndarray, h: int, w: int) -> np.ndarray:
     return (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= h - 1)
 
 
-def photometric(rng: np.random.Generator, gray: np.ndarray) -> np.ndarray:
-    """A photometrically changed copy of a uint8 image (each change drawn with probability 1/2)."""
+def motion_blur(rng: np.random.Generator, img: np.ndarray, max_blur: int = 7) -> np.ndarray:
+    """``img`` (float32) smeared along a straight streak of random direction and an odd length
+    from 3 pixels up to ``max_blur``, as a camera turning during its exposure smears it."""
+    k = int(rng.integers(1, max(max_blur // 2, 1) + 1)) * 2 + 1
+    ker = np.zeros((k, k), np.float32)
+    ker[k // 2] = 1.0 / k
+    rot = cv2.getRotationMatrix2D((k / 2 - 0.5, k / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
+    ker = cv2.warpAffine(ker, rot, (k, k))
+    return cv2.filter2D(img, -1, ker / max(float(ker.sum()), 1e-6))
+
+
+def photometric(rng: np.random.Generator, gray: np.ndarray, max_blur: int = 7) -> np.ndarray:
+    """A photometrically changed copy of a uint8 image (each change drawn with probability 1/2).
+    ``max_blur``: the longest motion-blur streak in pixels (odd lengths from 3 up to it)."""
     img = gray.astype(np.float32)
     h, w = img.shape
     if rng.uniform() < 0.5:
@@ -82,13 +94,8 @@ def photometric(rng: np.random.Generator, gray: np.ndarray) -> np.ndarray:
         ax, ay = rng.uniform(0.2, 0.8) * w, rng.uniform(0.2, 0.8) * h
         d = ((xx - cx) / ax) ** 2 + ((yy - cy) / ay) ** 2
         img = img * (1 - rng.uniform(0.2, 0.7) * np.exp(-d))
-    if rng.uniform() < 0.5:                     # motion blur along a random direction
-        k = int(rng.integers(1, 4)) * 2 + 1
-        ker = np.zeros((k, k), np.float32)
-        ker[k // 2] = 1.0 / k
-        rot = cv2.getRotationMatrix2D((k / 2 - 0.5, k / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
-        ker = cv2.warpAffine(ker, rot, (k, k))
-        img = cv2.filter2D(img, -1, ker / max(float(ker.sum()), 1e-6))
+    if rng.uniform() < 0.5:
+        img = motion_blur(rng, img, max_blur)
     if rng.uniform() < 0.5:
         img = img + rng.normal(0, rng.uniform(0, 10), img.shape).astype(np.float32)
     if rng.uniform() < 0.5:                     # speckle (salt and pepper)

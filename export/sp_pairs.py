@@ -83,20 +83,37 @@ def _gray(color: np.ndarray, h: int, w: int) -> np.ndarray:
     return cv2.resize(cv2.cvtColor(color, cv2.COLOR_BGR2GRAY), (w, h), interpolation=cv2.INTER_AREA)
 
 
-def rgbd_pairs(n: int, h: int, w: int, seed: int = 0, per_scene: int = 50, bar=None) -> dict:
+def zoom_factor(rng: np.random.Generator, zoom: float) -> float:
+    """A room's focal-length factor, log-uniform in [1, ``zoom``] (1 without a draw when ``zoom`` is 1)."""
+    if zoom < 1.0:
+        raise ValueError(f"zoom must be at least 1, got {zoom}")
+    return 1.0 if zoom == 1.0 else float(np.exp(rng.uniform(0.0, np.log(zoom))))
+
+
+def training_scene(seed: int, factor: float = 1.0):
+    """A ``reloc-synth`` training room whose camera's focal length is ``factor`` times the
+    configuration's (its view that much narrower, at the same image size)."""
+    from .synth.scene import CONFS, build_scene
+    c = CONFS["train"]
+    return build_scene(seed=seed, conf="train", fx=c.fx * factor, fy=c.fy * factor)
+
+
+def rgbd_pairs(n: int, h: int, w: int, seed: int = 0, per_scene: int = 50, bar=None, zoom: float = 1.0) -> dict:
     """``n`` pairs of frames of ``reloc-synth`` training rooms (``per_scene`` anchors along each
-    room's map walk; seeds 1000 + 100 * seed + k, as the adaptation images).
+    room's map walk; seeds 1000 + 100 * seed + k, as the adaptation images). ``zoom``: each room's
+    camera has its focal length multiplied by ``zoom_factor``, so that an ``h x w`` image shows
+    the scene at up to ``zoom`` times its full view's pixel scale (what the runtime sees when it runs
+    the network on frames larger than the training images).
 
     Returns {"images": (2n, h, w) uint8 (pair k is images 2k, 2k + 1), "pairs": (2n, 2) int (both
     orders), "warps": (2n, N, 2) float32 (``FAR`` where not seen), "known": (2n, N) bool}."""
-    from .synth.scene import build_scene
     rng = np.random.default_rng([seed, 23])
     images, pairs, warps, known = [], [], [], []
     scene = 0
     while len(images) < 2 * n:
         if scene > 3 * (n // max(per_scene, 1) + 1):
             raise RuntimeError(f"{scene} training rooms gave only {len(images) // 2} of {n} pairs")
-        sc = build_scene(seed=1000 + seed * 100 + scene, conf="train")
+        sc = training_scene(1000 + seed * 100 + scene, zoom_factor(rng, zoom))
         scene += 1
         intr = sc.intrinsics
         walks = {name: sc.poses(name) for name in sc.paths}

@@ -38,7 +38,7 @@ from . import sp_losses as L
 from .checkpoint import read_state, write_state
 from .homography import inside, photometric, sample_homography, warp_image, warp_points
 from .shapes import random_shape
-from .sp_pairs import FAR, cell_points, rgbd_pairs
+from .sp_pairs import FAR, cell_points, rgbd_pairs, training_scene, zoom_factor
 from .superpoint import TRAINED_FORMAT as FORMAT
 from .superpoint import WIDTHS, SuperPoint, trained_network
 
@@ -66,6 +66,8 @@ class SPConfig:
     images: int = 600               # adapt: images labelled
     rgbd_pairs: bool = False        # adapt: the room frames rendered as RGB-D pairs (sp_pairs)
     rgbd_share: float = 0.5         # superpoint: share of each batch from those pairs, when the labels hold them
+    max_blur: int = 7               # the longest motion-blur streak of the photometric change, pixels
+    zoom: float = 1.0               # adapt: room cameras' focal length up to this factor (sp_pairs.zoom_factor)
 
 
 PRESETS = {
@@ -98,6 +100,10 @@ def stage_config(stage: str, conf: str = "cpu", **changes) -> SPConfig:
     for k in ("steps", "batch", "homographies", "images", "eval_images"):
         if int(getattr(c, k)) < 1:
             raise ValueError(f"{k} must be at least 1, got {getattr(c, k)}")
+    if c.zoom < 1.0:
+        raise ValueError(f"zoom must be at least 1, got {c.zoom}")
+    if c.max_blur < 3:
+        raise ValueError(f"max_blur must be at least 3 pixels (the shortest streak drawn), got {c.max_blur}")
     if c.lr_end is not None and not 0.0 <= c.lr_end <= c.lr:
         raise ValueError(f"lr_end must lie in [0, lr={c.lr}], got {c.lr_end}")
     if not 0.0 <= c.rgbd_share <= 1.0:
@@ -125,11 +131,11 @@ def valid_mask(H: np.ndarray, h: int, w: int, erode: int = 2) -> np.ndarray:
     return m
 
 
-def augmented(rng: np.random.Generator, img: np.ndarray, pts: np.ndarray):
+def augmented(rng: np.random.Generator, img: np.ndarray, pts: np.ndarray, max_blur: int = 7):
     """A homography and photometric change of a labelled image -> (image, points, valid, H)."""
     h, w = img.shape
     H = sample_homography(rng, h, w)
-    out = photometric(rng, warp_image(img, H))
+    out = photometric(rng, warp_image(img, H), max_blur)
     q = warp_points(H, pts)
     q = q[inside(q, h, w)]
     return out, q, valid_mask(H, h, w), H
@@ -139,7 +145,7 @@ def shapes_batch(rng: np.random.Generator, c: SPConfig, n: int | None = None):
     imgs, pts, valid = [], [], []
     for _ in range(n or c.batch):
         img, p = random_shape(rng, c.height, c.width)
-        img, p, v, _ = augmented(rng, img, p)
+        img, p, v, _ = augmented(rng, img, p, c.max_blur)
         imgs.append(img)
         pts.append(p)
         valid.append(v)
@@ -150,13 +156,14 @@ def to_tensor(imgs) -> torch.Tensor:
     return torch.from_numpy(np.stack(imgs).astype(np.float32) / 255.0)[:, None]
 
 
-def adapt_images(count: int, h: int, w: int, seed: int = 0, log=None, rgbd: bool = False
+def adapt_images(count: int, h: int, w: int, seed: int = 0, log=None, rgbd: bool = False, zoom: float = 1.0
                  ) -> tuple[np.ndarray, dict | None]:
     """(count, h, w) uint8 gray images of the project's own: frames of ``reloc-synth`` training
     rooms (two thirds) and random crops of the bundled public-domain photographs (one third).
     With ``rgbd`` the room frames are pairs of frames with their cell correspondences
     (``sp_pairs.rgbd_pairs``), returned beside the images; else 100 frames along each room's map
-    walk, and no pairs."""
+    walk, and no pairs. ``zoom``: the rooms' cameras narrowed by up to this factor
+    (``sp_pairs.zoom_factor``)."""
     from .synth.textures import PHOTOS, photo
     rng = np.random.default_rng([seed, 17])
     n_photo = count // 3
@@ -164,11 +171,11 @@ def adapt_images(count: int, h: int, w: int, seed: int = 0, log=None, rgbd: bool
     bar = progress(None, desc="adapt images", total=count, unit="img")
     pairs = None
     if rgbd:
-        pairs = rgbd_pairs(n_room // 2, h, w, seed, bar=bar)
+        pairs = rgbd_pairs(n_room // 2, h, w, seed, bar=bar, zoom=zoom)
         out = list(pairs.pop("images"))
         n_photo = count - len(out)
     else:
-        out = _walk_frames(n_room, h, w, seed, bar)
+        out = _walk_frames(n_room, h, w, seed, bar, zoom=zoom)
     names = sorted(PHOTOS)
     for k in range(n_photo):
         g = cv2.cvtColor(photo(names[k % len(names)]), cv2.COLOR_BGR2GRAY)
@@ -182,11 +189,11 @@ def adapt_images(count: int, h: int, w: int, seed: int = 0, log=None, rgbd: bool
     return np.stack(out), pairs
 
 
-def _walk_frames(n: int, h: int, w: int, seed: int, bar, per_scene: int = 100) -> list[np.ndarray]:
-    from .synth.scene import build_scene
+def _walk_frames(n: int, h: int, w: int, seed: int, bar, per_scene: int = 100, zoom: float = 1.0) -> list[np.ndarray]:
+    rng = np.random.default_rng([seed, 29])
     out: list[np.ndarray] = []
     for s in range((n + per_scene - 1) // per_scene):
-        sc = build_scene(seed=1000 + seed * 100 + s, conf="train")
+        sc = training_scene(1000 + seed * 100 + s, zoom_factor(rng, zoom))
         idx = np.linspace(0, sc.frame_count("map") - 1, min(per_scene, n - len(out))).round().astype(int)
         poses = sc.poses("map")
         for i in idx:
@@ -332,7 +339,7 @@ def adapt(detector, out, c: SPConfig, conf: str = "cpu", images: np.ndarray | No
     state = read_checkpoint(detector)
     net = trained_network(state, str(detector)).eval()
     if images is None:
-        images, pairs = adapt_images(c.images, c.height, c.width, c.seed, log, rgbd=c.rgbd_pairs)
+        images, pairs = adapt_images(c.images, c.height, c.width, c.seed, log, rgbd=c.rgbd_pairs, zoom=c.zoom)
     h, w = images.shape[1:]
     if h % 8 or w % 8:
         raise ValueError(f"adaptation images {h}x{w}: both sides must be multiples of 8")
@@ -400,10 +407,10 @@ def pair_batch(rng: np.random.Generator, images, labels, idx, c: SPConfig, rgbd:
     cen = cell_points(h, w)
     for i in idx:
         img, p = images[i], labels[i]
-        ia.append(photometric(rng, img))
+        ia.append(photometric(rng, img, c.max_blur))
         pa.append(p)
         va.append(np.ones((h, w), np.uint8))
-        b, q, v, H = augmented(rng, img, p)
+        b, q, v, H = augmented(rng, img, p, c.max_blur)
         ib.append(b)
         pb.append(q)
         vb.append(v)
@@ -411,15 +418,15 @@ def pair_batch(rng: np.random.Generator, images, labels, idx, c: SPConfig, rgbd:
         kn.append(np.ones(len(cen), bool))
     for k in rgbd_idx:
         a, b = rgbd["pairs"][k]
-        ia.append(photometric(rng, images[a]))
+        ia.append(photometric(rng, images[a], c.max_blur))
         pa.append(labels[a])
         va.append(np.ones((h, w), np.uint8))
         known, warped = rgbd["known"][k], rgbd["warps"][k]
         if rng.uniform() < 0.5:
-            img, q, v, H = augmented(rng, images[b], labels[b])
+            img, q, v, H = augmented(rng, images[b], labels[b], c.max_blur)
             warped = np.where((warped > FAR / 2).all(1, keepdims=True), warp_points(H, warped), warped)
         else:
-            img, q, v = photometric(rng, images[b]), labels[b], np.ones((h, w), np.uint8)
+            img, q, v = photometric(rng, images[b], c.max_blur), labels[b], np.ones((h, w), np.uint8)
         ib.append(img)
         pb.append(q)
         vb.append(v)
@@ -544,6 +551,13 @@ def add_command(sub) -> None:
     p.add_argument("--rgbd-share", type=float, default=None,
                    help="superpoint: share of each batch from pairs of RGB-D frames of a room (labels of "
                         "the adapt stage hold them; 0: homography pairs only)")
+    p.add_argument("--zoom", type=float, default=None, metavar="FACTOR",
+                   help="adapt: each training room's camera gets its focal length multiplied by a factor drawn "
+                        "log-uniformly from 1 to FACTOR, so that the images show the scene's detail at the pixel "
+                        "scale of frames larger than the training size (default: the conf's)")
+    p.add_argument("--max-blur", type=int, default=None, metavar="PX",
+                   help="magicpoint, superpoint: the longest motion-blur streak of the photometric change, in "
+                        "pixels of the training images (default: the conf's)")
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -557,7 +571,8 @@ def _cmd(a) -> Path:
         torch.set_num_threads(a.threads)
     c = stage_config(a.stage, a.conf, steps=a.steps, batch=a.batch, lr=a.lr, lr_end=a.lr_end,
                      images=a.images, homographies=a.homographies, height=a.height, width=a.width, seed=a.seed,
-                     rgbd_pairs=a.rgbd_pairs, rgbd_share=a.rgbd_share)
+                     rgbd_pairs=a.rgbd_pairs, rgbd_share=a.rgbd_share, max_blur=a.max_blur,
+                     zoom=a.zoom)
     if a.stage == "magicpoint":
         return train_magicpoint(a.out, c, a.conf, resume=a.resume)
     if a.stage == "adapt":

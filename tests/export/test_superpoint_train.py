@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 from rgbd_reloc.export import sp_losses as L
-from rgbd_reloc.export.homography import sample_homography, warp_image, warp_points
+from rgbd_reloc.export.homography import motion_blur, sample_homography, warp_image, warp_points
 from rgbd_reloc.export.keypoint_eval import evaluate, pair_scores, project_with_depth
 from rgbd_reloc.export.shapes import KINDS, draw_shape
 from rgbd_reloc.export.superpoint import SuperPoint, load_superpoint
@@ -64,6 +64,21 @@ def test_homography_keeps_every_pixel_sourced_and_moves_points():
         if 0 <= q[0] < 160 and 0 <= q[1] < 120 and w.max() > 0:
             peak = np.unravel_index(np.argmax(w), w.shape)
             assert abs(peak[1] - q[0]) <= 1.5 and abs(peak[0] - q[1]) <= 1.5
+
+
+def test_motion_blur_streaks_reach_the_configured_length():
+    # a dot smeared into a streak: its extent along the streak is the streak's length
+    dot = np.zeros((61, 61), np.float32)
+    dot[30, 30] = 1.0
+    for max_blur, lo, hi in ((7, 5.5, 9.0), (21, 17.0, 24.0)):
+        rng = np.random.default_rng(3)
+        lengths = []
+        for _ in range(100):
+            ys, xs = np.nonzero(motion_blur(rng, dot, max_blur) > 1e-3)
+            pts = np.c_[xs, ys].astype(np.float64)
+            lengths.append(np.linalg.norm(pts.max(0) - pts.min(0)))
+        assert min(lengths) >= 2.0 and lo <= max(lengths) <= hi, (max_blur, min(lengths), max(lengths))
+    assert train_main(["superpoint", "--stage", "magicpoint", "--out", "unused", "--max-blur", "1"]) == 2
 
 
 def test_cell_labels_follow_the_networks_layout():
@@ -180,12 +195,13 @@ def test_adapt_and_superpoint_stages(tmp_path, detector):
     assert labels.is_file()
 
 
-def test_rgbd_pairs_correspond_on_rendered_frames():
+@pytest.mark.parametrize("zoom", [1.0, 3.0])
+def test_rgbd_pairs_correspond_on_rendered_frames(zoom):
     """Two frames of a training room: each cell of A lands on the same surface in B (grey patches
-    around corresponding points agree far better than around random ones); with B = A every cell
-    with depth lands on itself."""
+    around corresponding points agree far better than around random ones), also with the rooms'
+    cameras narrowed (``zoom``); with B = A every cell with depth lands on itself."""
     from rgbd_reloc.export.sp_pairs import FAR, cell_points, correspondences, rgbd_pairs
-    d = rgbd_pairs(3, 120, 160, seed=0, per_scene=3)
+    d = rgbd_pairs(3, 120, 160, seed=0, per_scene=3, zoom=zoom)
     assert d["images"].shape == (6, 120, 160) and d["warps"].shape == (6, 300, 2)
     assert np.array_equal(d["pairs"][:2], [[0, 1], [1, 0]])
     cen = cell_points(120, 160)
@@ -210,6 +226,19 @@ def test_rgbd_pairs_correspond_on_rendered_frames():
     intr = Intrinsics(640, 480, 525.0, 525.0, 319.5, 239.5)
     w, known, seen = correspondences(depth, np.eye(4), depth, np.eye(4), intr, 120, 160)
     assert known.all() and seen.all() and np.abs(w - cen).max() < 1e-3
+
+
+def test_zoomed_training_rooms_narrow_the_camera():
+    from rgbd_reloc.export.sp_pairs import training_scene, zoom_factor
+    rng = np.random.default_rng(4)
+    f = np.array([zoom_factor(rng, 3.0) for _ in range(400)])
+    assert f.min() >= 1.0 and f.max() <= 3.0 and abs(np.median(f) - np.sqrt(3.0)) < 0.15   # log-uniform
+    state = rng.bit_generator.state
+    assert zoom_factor(rng, 1.0) == 1.0 and rng.bit_generator.state == state     # no draw: labels as before
+    with pytest.raises(ValueError):
+        zoom_factor(rng, 0.5)
+    a, b = training_scene(1000).intrinsics, training_scene(1000, 2.5).intrinsics
+    assert (b.width, b.height) == (a.width, a.height) and b.fx == pytest.approx(2.5 * a.fx)
 
 
 def test_superpoint_stage_learns_from_rgbd_pairs(tmp_path, detector):
