@@ -404,9 +404,10 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if "pnp" in conf.refine and inl.sum() >= 6:
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
     counted = _inlier_stats(T, inl, qi, Xw, method, lifted, conf)
+    refusal = _count_refusal(counted, rmse, method, conf)
     rival = None
     if (conf.max_rival_ratio > 0 and conf.gate == "full" and method == "kabsch" and solved is None
-            and not _count_refusal(counted, rmse, method, conf)):
+            and not refusal):
         rival = _rival(T, inl, qi, Xw, ci, lifted, cands, counted.uniq, conf, query_depth, intr, scene)
         t2 = _add_ms(timings, "rival", t2)
     if rival is not None and not rival.get("ruled_out"):
@@ -423,7 +424,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
         est.details["rival"] = rival
         est.details["early_exit"] = 0
         return est
-    if _count_refusal(counted, rmse, method, conf):
+    if refusal:
         # refused whatever the depth says (the counts, the spread and the residual do not change
         # with the depth refinement): neither the refinement nor the depth check runs
         est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
