@@ -182,7 +182,8 @@ def _run(loc: Localizer, src, out: Path, settings: dict, load_ms: float, limit, 
     gt = {f.name: f.pose for f in frames if f.pose is not None}
     if gt:
         kf = {str(n): np.asarray(T) for n, T in zip(loc.map.names, loc.map.T_wc)}
-        summary["metrics"] = evaluate(results, gt, kf)
+        # the map's scale as the pose stage took it: 5 cm x it is the same accuracy relative to the scene
+        summary["metrics"] = evaluate(results, gt, kf, length_scale=loc.map_scale)
         if viz is not None:
             from .eval.viz import trajectory_plot, write_png
             est = {r["name"]: np.asarray(r["pose"]) for r in results if r.get("ok")}

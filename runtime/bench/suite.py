@@ -10,7 +10,8 @@ built once and cached (``cli.run.resolve_map``); each (protocol, configuration) 
 
 The table gives, per configuration: full success (5 cm / 5 deg) over all queries, the precision of
 the reported poses, the share reported, the median rotation error (a query without pose counts as
-infinite, as in ``metrics.evaluate``) and, where the query folder lists its trusted queries
+infinite, as in ``metrics.evaluate``), full success at 5 cm times the map's scale (the ``scale``
+column: the map's median depth over 1.88 m; ``metrics.evaluate``'s ``success_scaled``) and, where the query folder lists its trusted queries
 (``trusted.txt``: "timestamp frame-index" lines, written by the kitchen splits), the full success
 on those alone.
 """
@@ -182,6 +183,8 @@ def run_suite(protocols: list[Protocol], out_dir, configs=("default", "baseline"
             row.update({"engine": s.get("engine"), "queries": m.get("queries", 0),
                         "full": m.get("success_5cm_5deg"), "precision": m.get("precision_5cm_5deg"),
                         "reported": m.get("reported"),
+                        "full_scaled": m.get("success_scaled"), "precision_scaled": m.get("precision_scaled"),
+                        "length_scale": m.get("length_scale"),
                         "median_rot_deg": m.get("median_rotation_deg"),
                         "median_trans_cm": m.get("median_translation_cm")})
             gt = {f.name: f.pose for f in open_frames(p.query) if f.pose is not None}
@@ -210,26 +213,29 @@ def _deg(v) -> str:
 
 
 def suite_table(rows: list[dict], configs) -> str:
-    """One markdown row per protocol; for each configuration full success, precision, reported,
-    median rotation error, the share of reported positions inside their covariance's 95 % ellipsoid
-    (``metrics.covariance_coverage``), and the trusted queries' full success where any protocol has them."""
+    """One markdown row per protocol, with the map's scale (``Localizer.map_scale``); for each
+    configuration full success, precision, reported, median rotation error, the share of reported
+    positions inside their covariance's 95 % ellipsoid (``metrics.covariance_coverage``), full
+    success at 5 cm times the scale, and the trusted queries' full success where any protocol has them."""
     trusted = any("trusted_full" in r for r in rows)
-    cols = ["full", "precision", "reported", "med rot deg", "inside 95 %"] + (["trusted full"] if trusted else [])
-    head = ["protocol", "n"] + [f"{c} {k}" for c in configs for k in cols]
+    cols = (["full", "precision", "reported", "med rot deg", "inside 95 %", "full 5cm x scale"]
+            + (["trusted full"] if trusted else []))
+    head = ["protocol", "n", "scale"] + [f"{c} {k}" for c in configs for k in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     by = {}
     for r in rows:
         by.setdefault(r["protocol"], {})[r["config"]] = r
     for name, per in by.items():
         n = next((str(r["queries"]) for r in per.values() if "queries" in r), "-")
-        cells = [name, n]
+        ls = next((r["length_scale"] for r in per.values() if r.get("length_scale") is not None), None)
+        cells = [name, n, "-" if ls is None else f"{ls:.2f}"]
         for c in configs:
             r = per.get(c, {})
             if "error" in r:
                 cells += ["error"] + ["-"] * (len(cols) - 1)
                 continue
             cells += [_pct(r.get("full")), _pct(r.get("precision")), _pct(r.get("reported")),
-                      _deg(r.get("median_rot_deg")), _pct(r.get("inside_95_position"))]
+                      _deg(r.get("median_rot_deg")), _pct(r.get("inside_95_position")), _pct(r.get("full_scaled"))]
             if trusted:
                 cells.append(f"{_pct(r['trusted_full'])} of {r['trusted_queries']}" if "trusted_full" in r else "-")
         lines.append("| " + " | ".join(cells) + " |")

@@ -6,6 +6,12 @@ query without pose counted as infinite, retrieval recall@1 and @5 (a retrieved k
 within 30 cm and 30 deg of the query's true pose), the precision of the reported poses (share of
 them within 5 cm / 5 deg) and the share of queries reported as localized.
 
+With a ``length_scale`` (the map's median depth over the kitchen's 1.88 m, the factor the pose
+stage scales its lengths by), full success and precision also at 5 cm times that factor and 5 deg:
+the same accuracy relative to the scene at a desk (about 0.3: 1.5 cm) as at a hall (about 2.4:
+12 cm). The 5 cm figure stays the headline; this one says how much of a difference between scales
+is the fixed 5 cm being looser at a desk and stricter at a hall.
+
 ``covariance_coverage``: how well the reported covariances describe the errors, the share of
 reported poses whose position (and rotation) error lies inside the 95 % ellipsoid of its covariance.
 """
@@ -38,12 +44,14 @@ def frame_status(record: dict, T_gt) -> str:
     return "correct" if t <= SUCCESS_T and a <= SUCCESS_R else "wrong"
 
 
-def evaluate(results: list[dict], ground_truth: dict, keyframe_poses: dict | None = None) -> dict:
+def evaluate(results: list[dict], ground_truth: dict, keyframe_poses: dict | None = None,
+             length_scale: float | None = None) -> dict:
     """The metrics over the queries that have ground truth.
 
     ``results``: dicts with ``name``, ``ok``, ``pose`` (4x4 nested list or array, or None) and
     ``retrieved`` (keyframe names, nearest first). ``ground_truth``: query name -> T_wc.
-    ``keyframe_poses``: keyframe name -> T_wc (needed for the recall figures).
+    ``keyframe_poses``: keyframe name -> T_wc (needed for the recall figures). ``length_scale``:
+    the factor of ``success_scaled`` and ``precision_scaled`` (module doc); None: not given.
     """
     rows = [r for r in results if r["name"] in ground_truth]
     n = len(rows)
@@ -81,6 +89,12 @@ def evaluate(results: list[dict], ground_truth: dict, keyframe_poses: dict | Non
         "precision_5cm_5deg": float(s5[reported].mean()) if reported.any() else float("nan"),
         "reported_count": int(reported.sum()),
     }
+    if length_scale is not None:
+        if not length_scale > 0:
+            raise ValueError(f"length_scale must be positive, got {length_scale!r}")
+        ss = (te <= SUCCESS_T * length_scale) & (re_ <= SUCCESS_R)
+        out.update(length_scale=float(length_scale), success_scaled=share(ss),
+                   precision_scaled=float(ss[reported].mean()) if reported.any() else float("nan"))
     if keyframe_poses is not None:
         out["recall_at_1"] = share(np.array(r1, bool))
         out["recall_at_5"] = share(np.array(r5, bool))
@@ -98,6 +112,7 @@ COLUMNS = [
     ("recall@5", "recall_at_5", "pct"),
     ("precision", "precision_5cm_5deg", "pct"),
     ("reported", "reported", "pct"),
+    ("full 5cm x range", "success_scaled", "pct"),
 ]
 
 

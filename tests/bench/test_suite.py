@@ -184,8 +184,9 @@ def test_bench_suite_runs_both_configs(suite, tmp_path, capsys):
     table = [line for line in out.splitlines() if line.startswith("|")]
     head = table[0]
     for c in ("default", "baseline"):
-        for col in ("full", "precision", "reported", "med rot deg", "trusted full"):
+        for col in ("full", "precision", "reported", "med rot deg", "full 5cm x scale", "trusted full"):
             assert f"| {c} {col} |" in head, head
+    assert head.startswith("| protocol | n | scale |"), head
     assert [r.split("|")[1].strip() for r in table[2:]] == ["desk-fast", "desk-trusted"]
     rows = json.loads((tmp_path / "rows.json").read_text())["suite"]
     assert {(r["protocol"], r["config"]) for r in rows} == {(p, c) for p in ("desk-fast", "desk-trusted")
@@ -196,6 +197,17 @@ def test_bench_suite_runs_both_configs(suite, tmp_path, capsys):
         run = tmp_path / "runs" / r["protocol"] / f"{r['config']}-alpha-auto"
         summary = json.loads((run / "summary.json").read_text())
         assert summary["pose"] == r["config"] and summary["metrics"]["success_5cm_5deg"] == r["full"]
+        # the desk map's scale: its median depth over the kitchen's 1.88 m, and success at 5 cm x it
+        # counted from the poses themselves
+        depth = [d[d > 0] for d in (f.depth() for f in open_frames(suite / "desk" / "map"))]
+        assert r["length_scale"] == pytest.approx(np.median(np.concatenate(depth)) / 1.88, rel=0.05)
+        assert 0.15 < r["length_scale"] < 0.5
+        recs = [json.loads(line) for line in (run / "results.jsonl").read_text().splitlines()]
+        truth = {f.name: f.pose for f in open_frames(r["query"])}
+        errs = [(g.translation_error(np.asarray(x["pose"]), truth[x["name"]]),
+                 g.rotation_error_deg(np.asarray(x["pose"]), truth[x["name"]])) for x in recs if x["ok"]]
+        within = sum(t <= 0.05 * r["length_scale"] and a <= 5.0 for t, a in errs)
+        assert round(r["full_scaled"] * r["queries"]) == within <= round(r["full"] * r["queries"])
         assert r["engine"] == summary["engine"] == resolve_engine("auto")
     # the engine that ran (bf16 where the CPU has it changes answers) is printed and kept beside the CPU
     info = json.loads((tmp_path / "rows.json").read_text())
@@ -283,6 +295,23 @@ def suite_rows(suite, tmp_path_factory):
     out = tmp_path_factory.mktemp("suite-runs")
     return run_suite(read_suite(suite), out / "runs", configs=["default", "baseline"], alpha="auto",
                      cache_dir=out / "cache", threads=1, log=lambda m: None)
+
+
+def test_success_at_the_scene_scale_counts_5_cm_times_the_scale():
+    """``evaluate``'s ``length_scale``: a pose 3 cm off is within 5 cm x 1 and not x 0.5; one 8 cm off
+    only at x 2; a refused query never; the 5 cm figures do not change."""
+    eye = np.eye(4)
+    off = lambda cm: g.se3(np.eye(3), np.array([cm / 100, 0.0, 0.0]))  # noqa: E731
+    res = [{"name": "a", "ok": True, "pose": off(3)}, {"name": "b", "ok": True, "pose": off(8)},
+           {"name": "c", "ok": False, "pose": None}]
+    gt = {"a": eye, "b": eye, "c": eye}
+    for ls, full, prec in ((0.5, 0.0, 0.0), (1.0, 1 / 3, 0.5), (2.0, 2 / 3, 1.0)):
+        m = evaluate(res, gt, length_scale=ls)
+        assert m["success_scaled"] == pytest.approx(full) and m["precision_scaled"] == pytest.approx(prec)
+        assert m["success_5cm_5deg"] == pytest.approx(1 / 3) and m["length_scale"] == ls
+    assert "success_scaled" not in evaluate(res, gt)
+    with pytest.raises(ValueError):
+        evaluate(res, gt, length_scale=0.0)
 
 
 def test_defaults_are_not_below_the_baseline_at_any_scale(suite_rows):
