@@ -582,6 +582,8 @@ def _decision(est, conf: PoseConfig) -> dict:
         d["rival"] = dict(det["rival"])
     if "depth_fitness" in det:          # the depth check of a feature pose (the gate's evidence)
         d["depth_check"] = {"fitness": float(det["depth_fitness"]), "violation": float(det["depth_violation"])}
+        if det.get("depth_views") is not None:  # judged again with the keyframes near the pose
+            d["depth_check"].update(det["depth_views"])
     if est.method == "icp":
         d["depth_only"] = {k: det[k] for k in ("fitness", "rmse", "violation", "constraint", "constraint_rot",
                                                 "agreeing", "rival_margin", "rival_margin_near", "rival_keyframes",

@@ -74,6 +74,12 @@ class PoseConfig:
     depth_check: bool = True             # also test the query depth against the keyframes' depth
     min_depth_fitness: float = 0.35      # share of query depth points on a keyframe surface
     max_depth_violation: float = 0.08    # share of query depth points in a keyframe's free space
+    # a pose the depth check refuses against the candidates is judged once more against them and up
+    # to this many more map keyframes, those that best see a camera at that pose
+    # (``Localizer.views_near``): retrieval chose the candidates for the query's look, and where
+    # the camera turns they may not cover what it sees from its pose (BENCHMARKS.md "Session 24").
+    # 0: the candidates alone
+    depth_check_views: int = 5
     icp: IcpConfig = field(default_factory=IcpConfig)
     # Scale: every length above (``POSE_LENGTHS``, and ``icp.ICP_LENGTHS``) holds at ``ref_depth``, the
     # median depth of the map frames it was calibrated on (the kitchen-hard map, docs/pose.md), and is

@@ -204,9 +204,10 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
     built while the features were extracted); it changes no result. ``executor``: a
     ``concurrent.futures`` executor whose free worker takes half of each descriptor matching.
     ``deadline`` (``core.budget``) is asked before the refinement, the depth check and the
-    depth-only fallback start; once it is spent it raises ``BudgetExceeded``. ``neighbours(T)``: the
-    map's keyframe views that see a camera at T, for the depth-only fallback's rival
-    (``icp.localize_depth``); None: the candidates alone judge it."""
+    depth-only fallback start; once it is spent it raises ``BudgetExceeded``. ``neighbours(T, n)``:
+    the ``n`` map keyframe views that best see a camera at T, for the depth check of a feature pose
+    the candidates' depth refuses (``PoseConfig.depth_check_views``) and the depth-only fallback's
+    rival (``icp.localize_depth``); None: the candidates alone judge them."""
     conf = conf or PoseConfig()
     if conf.method not in ("auto", "features", "icp"):
         raise InputError(f"PoseConfig.method must be auto, features or icp, got {conf.method!r}")
@@ -239,7 +240,8 @@ def estimate_pose(query_feats: Features | None, query_depth: np.ndarray | None, 
             or scene.max_range != conf.icp.max_range or any(a is not b for a, b in zip(scene.candidates, cands)):
         scene = DepthQuery(query_depth, intrinsics, cands, conf.icp)
     if conf.method in ("auto", "features") and query_feats is not None and len(query_feats) > 0:
-        est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings, scene, executor, deadline)
+        est = _feature_pose(query_feats, query_depth, intrinsics, cands, conf, timings, scene, executor, deadline,
+                            neighbours)
         if est.ok:
             return est
     if conf.method in ("auto", "icp") and scene.usable:
@@ -367,7 +369,7 @@ def _liftable(lifted, conf: PoseConfig) -> np.ndarray | None:
 
 
 def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timings, scene: DepthQuery,
-                  executor=None, deadline: Deadline = NO_DEADLINE) -> PoseEstimate:
+                  executor=None, deadline: Deadline = NO_DEADLINE, neighbours=None) -> PoseEstimate:
     t0 = time.perf_counter()
     solved = None
     # every query keypoint lifted once: the matching's choice, the solvers and the gate index it
@@ -465,7 +467,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     if conf.depth_check and method == "kabsch" and scene.usable:
         deadline.check("the depth check")
     est = _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf, base, scene,
-                T_check=T_depth, refined=bool(refined.get("icp_refined")), counted=counted)
+                T_check=T_depth, refined=bool(refined.get("icp_refined")), counted=counted, neighbours=neighbours)
     est.details.update(refined)
     if rival is not None:
         est.details["rival"] = rival
@@ -478,6 +480,38 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
     est.disagreement = refined.get("icp_delta")
     est.details["early_exit"] = int(solved is not None)
     return est
+
+
+def _depth_refuses(dev: dict | None, conf: PoseConfig) -> bool:
+    return dev is not None and (dev["fitness"] < conf.min_depth_fitness or dev["violation"] > conf.max_depth_violation)
+
+
+def _depth_check(query_depth, intr, cands, T, conf: PoseConfig, scene: DepthQuery, information: bool, neighbours,
+                 details: dict) -> dict | None:
+    """The depth check's evidence of pose T (``depth_evidence``) against the candidates; where it
+    refuses T and ``neighbours`` is given, against the candidates and up to
+    ``conf.depth_check_views`` map keyframes not among them that best see a camera at T: the map's
+    surfaces where the camera is, not only where the candidates looked. Writes ``depth_fitness``,
+    ``depth_violation``, ``depth_rmse`` and, after a second judgement, ``depth_views`` (the
+    keyframes added and the candidates' own figures) into ``details``."""
+    dev = depth_evidence(query_depth, intr, cands, T, conf.icp, scene=scene, information=information)
+    if _depth_refuses(dev, conf) and neighbours is not None and conf.depth_check_views > 0:
+        names = {c.name for c in cands}
+        extra = [v for v in neighbours(T, conf.depth_check_views + len(cands))
+                 if v.name not in names][: conf.depth_check_views]
+        if extra:
+            more = list(cands) + extra
+            dev2 = depth_evidence(query_depth, intr, more, T, conf.icp, scene=scene.against(more),
+                                  information=information)
+            if dev2 is not None:
+                details["depth_views"] = {"keyframes": [v.name for v in extra],
+                                          "candidates_fitness": round(float(dev["fitness"]), 4),
+                                          "candidates_violation": round(float(dev["violation"]), 4)}
+                dev = dev2
+    if dev is not None:
+        details.update({"depth_fitness": dev["fitness"], "depth_violation": dev["violation"],
+                        "depth_rmse": dev["rmse"]})
+    return dev
 
 
 def _rival(T, inl, qi, Xw, ci, lifted, cands, uniq: int, conf: PoseConfig, query_depth=None, intr=None,
@@ -638,12 +672,13 @@ def _count_refusal(c: _Counted, rmse: float, method: str, conf: PoseConfig) -> s
 
 def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf: PoseConfig, base,
           scene: DepthQuery, T_check=None, refined: bool = False, counted: _Counted | None = None,
-          check_depth: bool = True) -> PoseEstimate:
+          check_depth: bool = True, neighbours=None) -> PoseEstimate:
     """The gate (module doc). ``T_check``: the pose that fits the query depth (its ICP refinement)
     for the depth check, when it differs from the reported ``T``; None: ``T``. ``refined``: the
     reported pose is the depth refinement's (its information then includes the depth's).
     ``counted``: ``_inlier_stats`` of these inliers, when already made; ``check_depth`` False: no
-    depth check (for an inlier set ``_count_refusal`` refuses anyway)."""
+    depth check (for an inlier set ``_count_refusal`` refuses anyway). ``neighbours``: as
+    ``estimate_pose``'s, for ``_depth_check``."""
     cnt = counted if counted is not None else _inlier_stats(T, inl, qi, Xw, method, lifted, conf)
     uniq, ratio, Pc, spread, min_spread, at_range = (cnt.uniq, cnt.ratio, cnt.Pc, cnt.spread, cnt.min_spread,
                                                      cnt.at_range)
@@ -658,12 +693,9 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
     kab = method == "kabsch"
     if conf.depth_check and kab and scene.usable and check_depth:
         t0 = time.perf_counter()
-        dev = depth_evidence(query_depth, intr, cands, T if T_check is None else T_check, conf.icp, scene=scene,
-                             information=refined)
+        dev = _depth_check(query_depth, intr, cands, T if T_check is None else T_check, conf, scene, refined,
+                           neighbours, details)
         base["timings"]["depth_check"] = (time.perf_counter() - t0) * 1e3
-        if dev is not None:
-            details.update({"depth_fitness": dev["fitness"], "depth_violation": dev["violation"],
-                            "depth_rmse": dev["rmse"]})
     est = PoseEstimate(False, None, confidence=confidence, inliers=uniq, method=method, T_attempt=T,
                        inlier_ratio=ratio, rmse=rmse, spread=spread, support=support,
                        details=details, **base)

@@ -393,6 +393,51 @@ def _moved_copy(view: KeyframeView, M: np.ndarray, name: str) -> KeyframeView:
                         view.depth, view.depth_intrinsics)
 
 
+def _partly_seen(view: KeyframeView, keep: float) -> KeyframeView:
+    """``view`` (renamed) whose small depth image keeps only its left ``keep`` share of columns: a
+    candidate that saw only part of what the query sees."""
+    d = np.array(view.depth, copy=True)
+    d[:, int(keep * d.shape[1]):] = 0
+    return KeyframeView("part-" + view.name, view.T_wc, view.features, view.points_w, view.valid, d,
+                        view.depth_intrinsics)
+
+
+def test_the_depth_check_refused_by_the_candidates_asks_the_keyframes_near_the_pose(setup):
+    """Candidates whose depth covers a quarter of their view: at the right pose the query's depth
+    fits them too little, and the depth check refuses. Judged again with the map keyframes that see
+    the camera at that pose (here the same four frames, whole), it fits and the pose is reported,
+    with the candidates' own figures; keyframes from another part of the kitchen add no surface
+    the query sees and the refusal stands; ``depth_check_views`` 0 asks none."""
+    q = setup["query"]
+    cands = [_partly_seen(v, 0.25) for v in setup["near"]]
+    conf = PoseConfig(method="features", refine="")
+    asked = []
+
+    def near(T, n):
+        asked.append(n)
+        return setup["near"][:n]
+
+    alone = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, cands, conf)
+    assert not alone.ok and alone.reason.startswith("query depth does not fit the keyframes"), alone.reason
+    f0 = alone.details["depth_fitness"]
+    assert f0 < conf.min_depth_fitness and "depth_views" not in alone.details
+    est = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, cands, conf, neighbours=near)
+    assert est.ok, est.reason
+    te, re = _err(est.T_wc, q.pose)
+    assert te < 0.05 and re < 3.0
+    dv = est.details["depth_views"]
+    assert dv["keyframes"] == [v.name for v in setup["near"]] and dv["candidates_fitness"] == round(f0, 4)
+    assert est.details["depth_fitness"] >= max(2 * f0, conf.min_depth_fitness)
+    assert asked == [conf.depth_check_views + len(cands)]
+    elsewhere = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, cands, conf,
+                              neighbours=lambda T, n: setup["far"][:n])
+    assert not elsewhere.ok and elsewhere.reason.startswith("query depth does not fit the keyframes")
+    assert elsewhere.details["depth_fitness"] == pytest.approx(f0, abs=0.02)
+    off = estimate_pose(setup["feats"], setup["depth"], q.intrinsics, cands, replace(conf, depth_check_views=0),
+                        neighbours=near)
+    assert not off.ok and "depth_views" not in off.details and len(asked) == 1
+
+
 def test_a_copy_of_the_place_elsewhere_makes_the_pose_ambiguous(setup):
     """Two candidates of the query's place and a copy of a third 2 m away and turned 162 degrees (a
     room's symmetric half): whichever place the pooled matches gather at, one keyframe's matches
