@@ -11,9 +11,9 @@ built once and cached (``cli.run.resolve_map``); each (protocol, configuration) 
 The table gives, per configuration: full success (5 cm / 5 deg) over all queries, the precision of
 the reported poses, the share reported, the median rotation error (a query without pose counts as
 infinite, as in ``metrics.evaluate``), full success at 5 cm times the map's scale (the ``scale``
-column: the map's median depth over 1.88 m; ``metrics.evaluate``'s ``success_scaled``) and, where the query folder lists its trusted queries
-(``trusted.txt``: "timestamp frame-index" lines, written by the kitchen splits), the full success
-on those alone.
+column: the map's median depth over 1.88 m; ``metrics.evaluate``'s ``success_scaled``) and,
+where the query folder lists its trusted queries (``trusted.txt``: "timestamp frame-index" lines,
+written by the kitchen splits), the full success on those alone.
 """
 from __future__ import annotations
 

@@ -8,9 +8,9 @@ them within 5 cm / 5 deg) and the share of queries reported as localized.
 
 With a ``length_scale`` (the map's median depth over the kitchen's 1.88 m, the factor the pose
 stage scales its lengths by), full success and precision also at 5 cm times that factor and 5 deg:
-the same accuracy relative to the scene at a desk (about 0.3: 1.5 cm) as at a hall (about 2.4:
-12 cm). The 5 cm figure stays the headline; this one says how much of a difference between scales
-is the fixed 5 cm being looser at a desk and stricter at a hall.
+the same accuracy relative to the scene at every range (a desk at a third of the kitchen's range
+held to a third of 5 cm). The 5 cm figure stays the headline; this one says how much of a
+difference between scales is the fixed 5 cm being looser at a desk and stricter at a hall.
 
 ``covariance_coverage``: how well the reported covariances describe the errors, the share of
 reported poses whose position (and rotation) error lies inside the 95 % ellipsoid of its covariance.
@@ -112,7 +112,7 @@ COLUMNS = [
     ("recall@5", "recall_at_5", "pct"),
     ("precision", "precision_5cm_5deg", "pct"),
     ("reported", "reported", "pct"),
-    ("full 5cm x range", "success_scaled", "pct"),
+    ("full 5cm x scale", "success_scaled", "pct"),
 ]
 
 

@@ -483,6 +483,7 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
 
 
 def _depth_refuses(dev: dict | None, conf: PoseConfig) -> bool:
+    """Whether depth evidence (``depth_evidence``) fails the gate's fitness or free-space bound."""
     return dev is not None and (dev["fitness"] < conf.min_depth_fitness or dev["violation"] > conf.max_depth_violation)
 
 
@@ -555,8 +556,7 @@ def _rival(T, inl, qi, Xw, ci, lifted, cands, uniq: int, conf: PoseConfig, query
         dev = depth_evidence(query_depth, intr, cands, T_best, conf.icp, scene=scene)
         if dev is not None:
             best.update(fitness=round(float(dev["fitness"]), 4), violation=round(float(dev["violation"]), 4),
-                        ruled_out=bool(dev["fitness"] < conf.min_depth_fitness
-                                       or dev["violation"] > conf.max_depth_violation))
+                        ruled_out=_depth_refuses(dev, conf))
     return best
 
 
