@@ -13,7 +13,11 @@ retrieved keyframes (the depth check's association):
 - ``repeats``: pairs of the query's own keypoints that are each other's nearest descriptor, lifted
   by the query's depth, at least 0.1 x the map's scale apart and within 10 deg of the free
   direction, counted in the most common length (bins of 0.05 x scale, with the two next to it),
-  and that length over the scale (a texture that repeats along the free direction).
+  and that length over the scale (a texture that repeats along the free direction);
+- ``shifted``: the guided support of the pose moved along the free direction by the most common
+  offset (farther than ``rival_distance``) between each lifted query keypoint at the pose and its
+  five nearest map descriptors among the candidates' 3D points, over the support of the pose
+  itself (support: query keypoints with one of those five within the RANSAC threshold).
 
 A pose whose error is over 0.3 x scale is listed as a copy; the summary gives how many poses
 within 0.3 x scale share a copy's figures. ``--near-truth``: for one query, the retrieval ranks
@@ -70,6 +74,39 @@ def repeats(feats, depth, intr, u_cam, scale: float) -> tuple[int, float]:
     return int(hist[max(k - 1, 0):k + 2].sum()), 0.05 * k
 
 
+def shifted_support(loc: Localizer, feats, depth, intr, views, T, u) -> tuple[float, float]:
+    """(support ratio, shift over scale) of T moved along ``u`` (world) against T (``shifted``)."""
+    conf = loc.pose_config
+    uv = feats.keypoints
+    px = np.clip(np.round(uv).astype(int), 0, [intr.width - 1, intr.height - 1])
+    z = depth[px[:, 1], px[:, 0]]
+    ok = z > 0
+    P = np.stack([(uv[:, 0] - intr.cx) / intr.fx * z, (uv[:, 1] - intr.cy) / intr.fy * z, z], 1)[ok]
+    X = np.concatenate([np.asarray(v.points_w, np.float64)[v.with_points()[0]] for v in views])
+    S = feats.descriptors[ok] @ np.concatenate([v.with_points()[1] for v in views]).T
+    top = np.argpartition(-S, 5, axis=1)[:, :5]
+    thr = conf.threshold
+
+    def support(H):
+        W = P @ H[:3, :3].T + H[:3, 3]
+        return int((np.linalg.norm(X[top] - W[:, None, :], axis=2).min(1) < thr).sum())
+
+    dd = X[top] - (P @ T[:3, :3].T + T[:3, 3])[:, None, :]
+    along = dd @ u
+    perp = np.linalg.norm(dd - along[..., None] * u, axis=2)
+    offsets = along[(perp < thr) & (np.abs(along) > conf.rival_distance)]
+    best, shift = 0, 0.0
+    if len(offsets):
+        bins, counts = np.unique(np.round(offsets / thr).astype(int), return_counts=True)
+        for b in bins[np.argsort(-counts)][:3]:
+            H = T.copy()
+            H[:3, 3] += b * thr * u
+            n = support(H)
+            if n > best:
+                best, shift = n, b * thr
+    return best / max(support(T), 1), shift / conf.scale
+
+
 def survey(a) -> None:
     rows = []
     for p in read_suite(a.suite):
@@ -82,20 +119,24 @@ def survey(a) -> None:
             color, depth = f.rgbd()
             T, s = np.asarray(r["pose"]), float(r["decision"]["scale"])
             t, ang = _pose_errors(T, f.pose)
-            eig, u = free_direction(loc, depth, f.intrinsics, [loc.view(loc.map.index_of(k)) for k in r["retrieved"]], T)
+            views = [loc.view(loc.map.index_of(k)) for k in r["retrieved"]]
+            eig, u = free_direction(loc, depth, f.intrinsics, views, T)
+            feats = loc._timed_features(color)[0]
             off = T[:3, 3] - f.pose[:3, 3]
             slide = float(np.degrees(np.arccos(min(1.0, abs(u @ off) / max(np.linalg.norm(off), 1e-12)))))
-            n, length = repeats(loc._timed_features(color)[0], depth, f.intrinsics, T[:3, :3].T @ u, s)
+            n, length = repeats(feats, depth, f.intrinsics, T[:3, :3].T @ u, s)
+            ratio, shift = shifted_support(loc, feats, depth, f.intrinsics, views, T, u)
             rows.append(dict(protocol=p.name, query=r["name"], error_over_scale=t / s, rot=ang, eig=eig,
-                             slide_deg=slide, repeats=n, repeat_length=length))
+                             slide_deg=slide, repeats=n, repeat_length=length, shifted=ratio, shift=shift))
         loc.close()
     copies = [r for r in rows if r["error_over_scale"] > 0.3]
     good = [r for r in rows if r["error_over_scale"] <= 0.3]
-    print("| protocol | query | error / scale | rotation deg | eig | error to free direction, deg | repeats | repeat / scale |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| protocol | query | error / scale | rotation deg | eig | error to free direction, deg | repeats | "
+          "repeat / scale | shifted support | shift / scale |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in copies:
         print(f"| {r['protocol']} | {r['query']} | {r['error_over_scale']:.3f} | {r['rot']:.2f} | {r['eig']:.4f} | "
-              f"{r['slide_deg']:.1f} | {r['repeats']} | {r['repeat_length']:.2f} |")
+              f"{r['slide_deg']:.1f} | {r['repeats']} | {r['repeat_length']:.2f} | {r['shifted']:.2f} | {r['shift']:+.2f} |")
     if copies:
         top = max(c["eig"] for c in copies)
         low = [g for g in good if g["eig"] <= top]
@@ -104,6 +145,11 @@ def survey(a) -> None:
               f"{len(low)} have eig <= {top:.4f} (the copies' largest), {len(rep)} of those also >= "
               f"{min(c['repeats'] for c in copies)} repeats: "
               + ", ".join(f"{g['protocol']} {g['query']} ({g['repeats']})" for g in rep))
+        for cut in (0.7, 1.0):
+            c = sum(r["shifted"] >= cut for r in copies)
+            g = [x for x in good if x["shifted"] >= cut]
+            print(f"shifted support >= {cut}: {c} of the {len(copies)} copies, {len(g)} correct: "
+                  + ", ".join(f"{x['protocol']} {x['query']} ({x['shifted']:.2f})" for x in g))
 
 
 def near_truth(a) -> None:
