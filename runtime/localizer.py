@@ -580,6 +580,8 @@ def _decision(est, conf: PoseConfig) -> dict:
         d["inlier_ratio"] = float(est.inlier_ratio)
     if det.get("rival") is not None:    # the strongest pose elsewhere of one keyframe's matches
         d["rival"] = dict(det["rival"])
+    if det.get("spread_waived") is not None:    # reported although its inliers are concentrated
+        d["spread_waived"] = dict(det["spread_waived"])
     if "depth_fitness" in det:          # the depth check of a feature pose (the gate's evidence)
         d["depth_check"] = {"fitness": float(det["depth_fitness"]), "violation": float(det["depth_violation"])}
         if det.get("depth_views") is not None:  # judged again with the keyframes near the pose

@@ -52,6 +52,12 @@ class PoseConfig:
     # inliers' own median range, so that a view of a near desk is held to what a view of a wall
     # twice as far would be)
     min_spread: float = 0.15
+    # a 3D-3D pose refused only for the spread above is reported when the depth check at it (as the
+    # gate tests it) finds at most this share of the query's visible depth crossing keyframe free
+    # space and passes the rest of the gate: the depth then confirms what the concentrated features
+    # cannot pin down. A share, not a length; None: the spread bound refuses outright (BENCHMARKS.md
+    # "Session 27")
+    concentrated_max_violation: float | None = 0.01
     max_rmse: float = 0.025              # metres, of the 3D inliers
     pnp_min_inliers: int = 60
     pnp_min_inlier_ratio: float = 0.3

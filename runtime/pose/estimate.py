@@ -407,6 +407,8 @@ def _feature_pose(query_feats, query_depth, intr, cands, conf: PoseConfig, timin
         T = _refine_pnp(T, Xw[inl], uv[inl], intr)
     counted = _inlier_stats(T, inl, qi, Xw, method, lifted, conf)
     refusal = _count_refusal(counted, rmse, method, conf)
+    if refusal and _spread_waivable(counted, rmse, method, conf, scene):
+        refusal = ""        # the depth check decides (``_gate``)
     rival = None
     if (conf.max_rival_ratio > 0 and conf.gate == "full" and method == "kabsch" and solved is None
             and not refusal):
@@ -649,9 +651,10 @@ def _inlier_stats(T, inl, qi, Xw, method, lifted, conf: PoseConfig) -> _Counted:
     return _Counted(uniq, ratio, Pc, inlier_spread(Pc), min_spread, at_range)
 
 
-def _count_refusal(c: _Counted, rmse: float, method: str, conf: PoseConfig) -> str:
+def _count_refusal(c: _Counted, rmse: float, method: str, conf: PoseConfig, spread: bool = True) -> str:
     """The gate's reason to refuse an inlier set on its counts, spread and residual alone (no depth
-    evidence, nothing the depth refinement changes), or "" when these pass."""
+    evidence, nothing the depth refinement changes), or "" when these pass. ``spread`` False: the
+    spread is not tested (``_spread_waivable``)."""
     kab = method == "kabsch"
     min_inl = conf.min_inliers if kab else conf.pnp_min_inliers
     min_ratio = conf.min_inlier_ratio if kab else conf.pnp_min_inlier_ratio
@@ -661,13 +664,21 @@ def _count_refusal(c: _Counted, rmse: float, method: str, conf: PoseConfig) -> s
         return ""
     if c.ratio < min_ratio:
         return f"low inlier ratio ({c.ratio:.2f} < {min_ratio:.2f})"
-    if c.spread < c.min_spread:
+    if spread and c.spread < c.min_spread:
         return f"inliers too concentrated ({c.spread:.3f} m < {c.min_spread:.3f} m)"
     if kab and not rmse <= conf.max_rmse:
         return f"high residual ({rmse * 100:.1f} cm > {conf.max_rmse * 100:.1f} cm)"
     if not kab and not rmse <= conf.pnp_max_rmse_px:
         return f"high reprojection error ({rmse:.1f} px > {conf.pnp_max_rmse_px:.1f} px)"
     return ""
+
+
+def _spread_waivable(c: _Counted, rmse: float, method: str, conf: PoseConfig, scene: DepthQuery) -> bool:
+    """Whether an inlier set refused by its spread alone goes on to the depth refinement and the
+    depth check, which may report it (``PoseConfig.concentrated_max_violation``)."""
+    return (conf.concentrated_max_violation is not None and method == "kabsch" and conf.depth_check
+            and conf.gate == "full" and scene is not None and scene.usable and c.spread < c.min_spread
+            and not _count_refusal(c, rmse, method, conf, spread=False))
 
 
 def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands, conf: PoseConfig, base,
@@ -700,6 +711,12 @@ def _gate(T, inl, rmse, qi, uv, Xw, ci, method, query_depth, intr, lifted, cands
                        inlier_ratio=ratio, rmse=rmse, spread=spread, support=support,
                        details=details, **base)
     refusal = _count_refusal(cnt, rmse, method, conf)
+    if (refusal and dev is not None and _spread_waivable(cnt, rmse, method, conf, scene)
+            and dev["violation"] <= conf.concentrated_max_violation):
+        # the depth confirms the concentrated pose; the tests below still apply
+        details["spread_waived"] = {"spread": round(float(spread), 4), "bound": round(float(min_spread), 4),
+                                    "violation": round(float(dev["violation"]), 4)}
+        refusal = ""
     if refusal:
         est.reason = refusal
     elif conf.gate == "inliers":

@@ -438,6 +438,32 @@ def test_the_depth_check_refused_by_the_candidates_asks_the_keyframes_near_the_p
     assert not off.ok and "depth_views" not in off.details and len(asked) == 1
 
 
+def test_concentrated_inliers_are_reported_where_the_depth_confirms_them(setup):
+    """The query's keypoints cut to the middle quarter of the image: the inliers are too concentrated
+    for the spread bound, yet the depth check at the pose finds almost none of the query's depth in
+    the keyframes' free space, and the pose is reported (right within 5 cm and 3 degrees) with what
+    waived the bound; with the waiver off, or a violation bound below the pose's, it is refused for
+    its spread as before."""
+    q = setup["query"]
+    W, H = q.intrinsics.width, q.intrinsics.height
+    kp = setup["feats"].keypoints
+    middle = setup["feats"].subset((np.abs(kp[:, 0] - W / 2) < W / 8) & (np.abs(kp[:, 1] - H / 2) < H / 8))
+    conf = PoseConfig(method="features")
+    est = estimate_pose(middle, setup["depth"], q.intrinsics, setup["near"], conf)
+    assert est.ok, est.reason
+    te, re = _err(est.T_wc, q.pose)
+    assert te < 0.05 and re < 3.0
+    w = est.details["spread_waived"]
+    assert w["spread"] < w["bound"] and w["violation"] <= conf.concentrated_max_violation
+    off = estimate_pose(middle, setup["depth"], q.intrinsics, setup["near"],
+                        replace(conf, concentrated_max_violation=None))
+    assert not off.ok and off.reason.startswith("inliers too concentrated"), off.reason
+    assert "spread_waived" not in off.details
+    strict = estimate_pose(middle, setup["depth"], q.intrinsics, setup["near"],
+                           replace(conf, concentrated_max_violation=w["violation"] / 2))
+    assert not strict.ok and strict.reason.startswith("inliers too concentrated"), strict.reason
+
+
 def test_a_copy_of_the_place_elsewhere_makes_the_pose_ambiguous(setup):
     """Two candidates of the query's place and a copy of a third 2 m away and turned 162 degrees (a
     room's symmetric half): whichever place the pooled matches gather at, one keyframe's matches
