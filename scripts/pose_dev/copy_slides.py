@@ -52,13 +52,20 @@ def free_direction(loc: Localizer, depth, intr, views, T) -> tuple[float, np.nda
     return float(w[0]), V[:, 0]
 
 
-def repeats(feats, depth, intr, u_cam, scale: float) -> tuple[int, float]:
-    """(pairs, length over scale) of the query's texture repeating along ``u_cam``."""
+def _lifted(feats, depth, intr) -> tuple[np.ndarray, np.ndarray]:
+    """The keypoints with depth at their nearest pixel, in the camera frame, and which those are.
+    (Not ``geometry.lift_keypoints``, whose sub-pixel sampling the figures of BENCHMARKS.md
+    "Session 27" were not made with.)"""
     uv = feats.keypoints
     px = np.clip(np.round(uv).astype(int), 0, [intr.width - 1, intr.height - 1])
     z = depth[px[:, 1], px[:, 0]]
     ok = z > 0
-    P = np.stack([(uv[:, 0] - intr.cx) / intr.fx * z, (uv[:, 1] - intr.cy) / intr.fy * z, z], 1)[ok]
+    return np.stack([(uv[:, 0] - intr.cx) / intr.fx * z, (uv[:, 1] - intr.cy) / intr.fy * z, z], 1)[ok], ok
+
+
+def repeats(feats, depth, intr, u_cam, scale: float) -> tuple[int, float]:
+    """(pairs, length over scale) of the query's texture repeating along ``u_cam``."""
+    P, ok = _lifted(feats, depth, intr)
     D = feats.descriptors[ok].astype(np.float32)
     S = D @ D.T
     np.fill_diagonal(S, -np.inf)
@@ -77,11 +84,7 @@ def repeats(feats, depth, intr, u_cam, scale: float) -> tuple[int, float]:
 def shifted_support(loc: Localizer, feats, depth, intr, views, T, u) -> tuple[float, float]:
     """(support ratio, shift over scale) of T moved along ``u`` (world) against T (``shifted``)."""
     conf = loc.pose_config
-    uv = feats.keypoints
-    px = np.clip(np.round(uv).astype(int), 0, [intr.width - 1, intr.height - 1])
-    z = depth[px[:, 1], px[:, 0]]
-    ok = z > 0
-    P = np.stack([(uv[:, 0] - intr.cx) / intr.fx * z, (uv[:, 1] - intr.cy) / intr.fy * z, z], 1)[ok]
+    P, ok = _lifted(feats, depth, intr)
     X = np.concatenate([np.asarray(v.points_w, np.float64)[v.with_points()[0]] for v in views])
     S = feats.descriptors[ok] @ np.concatenate([v.with_points()[1] for v in views]).T
     top = np.argpartition(-S, 5, axis=1)[:, :5]

@@ -13,8 +13,8 @@ import json
 import sys
 from pathlib import Path
 
-from rgbd_reloc.runtime.bench.suite import read_results, read_suite
-from rgbd_reloc.runtime.eval.metrics import frame_status
+from pose_variants import _statuses      # this folder: the same status of a run folder's records
+from rgbd_reloc.runtime.bench.suite import read_suite
 from rgbd_reloc.runtime.io.frames import open_frames
 from rgbd_reloc.runtime.mapping.cache import resolve_map
 from rgbd_reloc.runtime.pose.config import PoseConfig, with_overrides
@@ -39,7 +39,7 @@ def main(argv) -> int:
             run = out / p.name / name
             run_queries(p.query, mp, run, pose=with_overrides(PoseConfig(), **json.loads(js or "{}")),
                         engine=ENGINE, log=lambda m: None)
-            status[name] = {r["name"]: (frame_status(r, gt[r["name"]]), r["reason"][:90]) for r in read_results(run)}
+            status[name] = _statuses(run, gt)
             good = sum(s == "correct" for s, _ in status[name].values())
             bad = sum(s == "wrong" for s, _ in status[name].values())
             t = total.setdefault(name, [0, 0])
